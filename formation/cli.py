@@ -1,0 +1,70 @@
+"""The ``formation`` command line.
+
+Each subcommand lives in a module that exposes ``register(subparsers)``; heavy imports (zenoh,
+rerun, matplotlib) happen inside the handlers, so ``formation check`` stays fast and the core
+never imports an adapter. A :class:`~formation.errors.FormationError` becomes one line on stderr
+(``formation: error: ...``) and its exit code; anything else is a bug and shows a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import signal
+import sys
+from collections.abc import Sequence
+
+from formation.errors import FormationError
+
+#: Modules that register subcommands, in ``--help`` order.
+COMMAND_MODULES = (
+    "formation.commands",
+    "coordinator.commands",
+    "agents.commands",
+    "recording.commands",
+    "experiments.commands",
+)
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with exit code 2 and a one-line message (argparse's default is usage + message)."""
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(
+        prog="formation",
+        description="Distributed emulator for rigid-formation control with prescribed orientation.",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+    sub.required = True
+    for name in COMMAND_MODULES:
+        try:
+            module = importlib.import_module(name)
+        except ModuleNotFoundError as err:
+            if err.name != name:
+                raise
+            continue  # a capability not installed in this build
+        module.register(sub)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``formation`` script; returns the exit code."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        code: int = args.handler(args)
+        return code
+    except FormationError as err:
+        print(f"formation: error: {err}", file=sys.stderr)
+        return err.exit_code
+    except KeyboardInterrupt:
+        print("formation: interrupted", file=sys.stderr)
+        return 128 + signal.SIGINT
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,120 @@
+"""``formation check`` and ``formation simulate`` (the core, no networking)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from formation.errors import SpecError, UsageError
+from formation.analysis import Analysis, analyse, format_report
+from formation.metrics import summarise
+from formation.outputs import prepare_out_dir, write_summary, write_trajectory
+from formation.spec import FormationSpec, load_spec
+
+
+def register(sub: Any) -> None:
+    p = sub.add_parser("check", help="validate a spec and print its rigidity/orientation/rate analysis",
+                       description="Validate SPEC and print the analysis report. Exit 0 when the formation "
+                                   "is well posed, 2 with a one-line error otherwise.")
+    p.add_argument("spec", metavar="SPEC", help="formation spec file (.toml)")
+    p.add_argument("--json", action="store_true", help="print the analysis as JSON instead of text")
+    p.set_defaults(handler=cmd_check)
+
+    p = sub.add_parser("simulate", help="run the centralised reference simulator",
+                       description="Run SPEC with the reference simulator (same discrete-time semantics as "
+                                   "the distributed run) and write DIR/summary.json and DIR/trajectory.npz.")
+    p.add_argument("spec", metavar="SPEC", help="formation spec file (.toml)")
+    p.add_argument("--out", required=True, metavar="DIR", help="output directory (created if missing)")
+    p.add_argument("--ticks", type=int, default=None, help="override the number of ticks (default: duration/dt)")
+    p.add_argument("--stride", type=int, default=1, metavar="N",
+                   help="keep every N-th tick in trajectory.npz (default 1; the last state is always kept)")
+    p.add_argument("--no-record", action="store_true", help="do not write recording.rrd")
+    p.add_argument("--quiet", action="store_true", help="no progress bar and no summary table")
+    p.set_defaults(handler=cmd_simulate)
+
+
+def load_and_analyse(path: str) -> tuple[FormationSpec, Analysis]:
+    """Parse and analyse a spec, raising SpecError/IllPosedError attributed to the file."""
+    spec = load_spec(path)
+    try:
+        return spec, analyse(spec)
+    except SpecError as err:
+        raise err.with_source(path) from None
+
+
+def cmd_check(args: argparse.Namespace) -> int:
+    _, analysis = load_and_analyse(args.spec)
+    if args.json:
+        print(json.dumps(analysis.to_dict(), indent=2))
+    else:
+        print(format_report(analysis))
+    return 0
+
+
+def positive_int(value: int | None, flag: str) -> None:
+    if value is not None and value < 1:
+        raise UsageError(f"{flag}: expected an integer >= 1, got {value}")
+
+
+def cmd_simulate(args: argparse.Namespace) -> int:
+    positive_int(args.ticks, "--ticks")
+    positive_int(args.stride, "--stride")
+    spec, analysis = load_and_analyse(args.spec)
+    out = prepare_out_dir(args.out)
+    from formation.progress import TickProgress
+    from formation.reference import simulate
+
+    model = analysis.model
+    ticks = spec.run.ticks if args.ticks is None else args.ticks
+    with TickProgress(ticks, enabled=not args.quiet, label=f"simulate {spec.name}") as bar:
+        def progress(k: int, p: np.ndarray) -> None:
+            from formation.metrics import distance_errors
+            bar.update(k, float(np.max(np.abs(distance_errors(model, p)))))
+
+        traj = simulate(model, ticks=ticks, stride=args.stride, progress=progress,
+                        progress_every=max(1, ticks // 200))
+    summary = summarise(
+        model, analysis.target, traj.t, traj.p, backend="reference",
+        predicted_rate=analysis.rates.continuous, predicted_rate_discrete=analysis.rates.discrete,
+        reflected=analysis.reflected, wall_time_s=traj.wall_time_s, ticks=traj.ticks,
+    )
+    summary["lost_readings"] = {str(int(i)): int(c) for i, c in zip(model.ids, traj.lost, strict=True)}
+    write_trajectory(out, traj.t, traj.p, model.ids)
+    if not args.no_record:
+        record_reference(args, spec, analysis, traj, out)
+    write_summary(out, summary)
+    if not args.quiet:
+        print_summary(summary, out)
+    return 0
+
+
+def record_reference(args: argparse.Namespace, spec: FormationSpec, analysis: Analysis, traj: Any, out: Path) -> None:
+    """Write DIR/recording.rrd when the recording adapter is installed (issue: Rerun logging)."""
+    try:
+        from recording.reference import record_trajectory  # type: ignore[import-not-found]
+    except ModuleNotFoundError:
+        return
+    record_trajectory(spec, analysis, traj, out)
+
+
+def print_summary(summary: dict[str, Any], out: Path) -> None:
+    rows = [
+        ("backend", summary["backend"]),
+        ("ticks", f"{summary['ticks']}  ({summary['ticks_per_s']:.0f} ticks/s)" if summary["ticks_per_s"] else summary["ticks"]),
+        ("converged", summary["converged"]),
+        ("max distance error", f"{summary['max_distance_error']:.3e} m"),
+        ("orientation error", ", ".join(f"{x:.3e} deg" for x in summary["orientation_error_deg"]) or "-"),
+        ("centroid", f"{np.round(summary['centroid_initial'], 9).tolist()} -> {np.round(summary['centroid_final'], 9).tolist()}"),
+        ("rate predicted", f"{summary['predicted_rate_discrete']:.6g} 1/s (continuous {summary['predicted_rate']:.6g})"),
+        ("rate measured", "-" if summary["measured_rate"] is None else f"{summary['measured_rate']:.6g} 1/s"),
+        ("outputs", str(out)),
+    ]
+    width = max(len(k) for k, _ in rows)
+    for k, v in rows:
+        print(f"{k:<{width}}  {v}", file=sys.stdout)
+

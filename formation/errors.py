@@ -1,0 +1,60 @@
+"""The project's small exception hierarchy.
+
+Every error a user can cause is a :class:`FormationError`; the CLI turns it into one line on
+stderr and the error's ``exit_code``. Nothing else is caught there, so a bug still shows a
+traceback.
+"""
+
+from __future__ import annotations
+
+
+class FormationError(Exception):
+    """Base class of every expected, user-facing failure."""
+
+    exit_code: int = 2
+
+
+class SpecError(FormationError):
+    """A spec file that cannot be read, parsed or validated (exit code 2).
+
+    ``field`` is a dotted path into the spec (``edges[2].distance``), ``source`` the file.
+    """
+
+    exit_code = 2
+
+    def __init__(self, field: str, message: str, source: str | None = None) -> None:
+        self.field = field
+        self.message = message
+        self.source = source
+        super().__init__(self.__str__())
+
+    def __str__(self) -> str:
+        where = f"{self.source}: " if self.source else ""
+        what = f"{self.field}: " if self.field else ""
+        return f"{where}{what}{self.message}"
+
+    def with_source(self, source: str) -> SpecError:
+        """The same error, attributed to ``source`` (the spec file's path)."""
+        return SpecError(self.field, self.message, source)
+
+
+class IllPosedError(SpecError):
+    """A spec that parses but describes a formation the controller cannot stabilise."""
+
+
+class UsageError(FormationError):
+    """Bad command-line usage that argparse cannot catch by itself (exit code 2)."""
+
+    exit_code = 2
+
+
+class AgentLostError(FormationError):
+    """An agent process disappeared during a run with ``on_agent_loss = "abort"`` (exit code 3)."""
+
+    exit_code = 3
+
+
+class RunError(FormationError):
+    """A distributed run that could not start or complete (router unreachable, timeouts; exit 4)."""
+
+    exit_code = 4

@@ -1,0 +1,84 @@
+"""The output contract shared by every backend: ``summary.json`` and ``trajectory.npz``.
+
+Files are written to a temporary name in the output directory and renamed into place, so a
+reader (or an interrupted run) never sees a half-written file.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from formation.errors import UsageError
+
+SUMMARY = "summary.json"
+TRAJECTORY = "trajectory.npz"
+
+
+def prepare_out_dir(path: str | Path) -> Path:
+    """Create the output directory (and parents); a path that is a file is a usage error."""
+    out = Path(path)
+    if out.exists() and not out.is_dir():
+        raise UsageError(f"--out: {out} exists and is not a directory")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise UsageError(f"--out: cannot create {out}: {err.strerror}") from None
+    return out
+
+
+def _clean(value: Any) -> Any:
+    """JSON-safe copy: non-finite floats become null (strict JSON has no NaN)."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: _clean(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_clean(v) for v in value]
+    return value
+
+
+def atomic_write_bytes(path: Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` via a temporary file in the same directory and a rename."""
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def write_summary(out: Path, summary: dict[str, Any]) -> Path:
+    """Write ``summary.json`` (pretty, strict JSON)."""
+    path = out / SUMMARY
+    atomic_write_bytes(path, (json.dumps(_clean(summary), indent=2, allow_nan=False) + "\n").encode())
+    return path
+
+
+def write_trajectory(out: Path, t: NDArray[np.float64], p: NDArray[np.float64], ids: NDArray[np.int64]) -> Path:
+    """Write ``trajectory.npz`` with ``t`` (T,), ``p`` (T, n, d) and ``ids`` (n,)."""
+    path = out / TRAJECTORY
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".npz", dir=out)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            np.savez(f, t=t, p=p, ids=ids)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def read_summary(out: str | Path) -> dict[str, Any]:
+    """Load ``summary.json`` from an output directory."""
+    data: dict[str, Any] = json.loads((Path(out) / SUMMARY).read_text())
+    return data

@@ -1,0 +1,476 @@
+"""Formation spec files: frozen, typed records parsed and validated once at the boundary.
+
+A spec is a TOML file (read with the standard library's :mod:`tomllib`); see the README for the
+format. :func:`load_spec` reads a file, :func:`parse_spec` validates an already-decoded mapping.
+Both raise :class:`~formation.errors.SpecError` naming the field, the bad value and what was
+expected. Geometric well-posedness (rigidity, realisability, orientation edges) is checked by
+:func:`formation.analysis.analyse`, which needs numerics; this module checks structure and types.
+
+Units: positions and distances in metres (any consistent length unit), times in seconds, angles
+in degrees.
+"""
+
+from __future__ import annotations
+
+import difflib
+import math
+import tomllib
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any, Literal
+
+from formation.errors import SpecError
+
+Mode = Literal["lockstep", "realtime"]
+AgentLossPolicy = Literal["abort", "freeze"]
+
+#: Upper bound on the number of agents, so a typo cannot ask for a billion processes.
+MAX_AGENTS = 10_000
+#: Upper bound on ticks (duration / dt) of one run.
+MAX_TICKS = 10_000_000
+#: Upper bound on ``delay.steps``.
+MAX_DELAY_STEPS = 10_000
+
+
+@dataclass(frozen=True)
+class AgentSpec:
+    """One agent. ``position`` is the initial world position, length ``dimension``.
+
+    ``frame_deg`` (2-D) / ``frame_rpy_deg`` (3-D) give the local frame; ``None`` means "not
+    given": aligned for orientation agents, drawn at random from ``run.seed`` otherwise.
+    """
+
+    id: int
+    position: tuple[float, ...]
+    frame_deg: float | None = None
+    frame_rpy_deg: tuple[float, float, float] | None = None
+    allow_misaligned: bool = False
+
+
+@dataclass(frozen=True)
+class EdgeSpec:
+    """A distance constraint between agents ``agents[0]`` and ``agents[1]`` (``distance`` > 0)."""
+
+    agents: tuple[int, int]
+    distance: float
+
+
+@dataclass(frozen=True)
+class OrientationSpec:
+    """An orientation constraint: desired ``p_j - p_i`` (world frame) for ``agents = (i, j)``."""
+
+    agents: tuple[int, int]
+    vector: tuple[float, ...]
+
+
+@dataclass(frozen=True)
+class ControlSpec:
+    """Gains of the control law (eq. 15) and an optional speed limit (m/s, world frame)."""
+
+    shape_gain: float = 1.0
+    orientation_gain: float = 1.0
+    max_speed: float | None = None
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """Control period ``dt`` (s), simulated ``duration`` (s), RNG ``seed`` and the timing mode."""
+
+    dt: float = 0.01
+    duration: float = 60.0
+    seed: int = 0
+    mode: Mode = "lockstep"
+    on_agent_loss: AgentLossPolicy = "abort"
+    tolerance: float = 1e-3
+
+    @property
+    def ticks(self) -> int:
+        """Number of control periods: ``round(duration / dt)``."""
+        return round(self.duration / self.dt)
+
+
+@dataclass(frozen=True)
+class NoiseSpec:
+    """Std-dev (m) of the Gaussian noise on each relative measurement, in the measuring frame."""
+
+    position_sigma: float = 0.0
+
+
+@dataclass(frozen=True)
+class DelaySpec:
+    """Neighbour data is ``steps`` control periods old."""
+
+    steps: int = 0
+
+
+@dataclass(frozen=True)
+class LossSpec:
+    """Each neighbour reading is lost with ``probability``; the last received one is reused."""
+
+    probability: float = 0.0
+
+
+@dataclass(frozen=True)
+class FormationSpec:
+    """A whole formation experiment, validated. Agents are kept in file order."""
+
+    name: str
+    dimension: int
+    agents: tuple[AgentSpec, ...]
+    edges: tuple[EdgeSpec, ...]
+    orientation: tuple[OrientationSpec, ...] = ()
+    control: ControlSpec = field(default_factory=ControlSpec)
+    run: RunSpec = field(default_factory=RunSpec)
+    noise: NoiseSpec = field(default_factory=NoiseSpec)
+    delay: DelaySpec = field(default_factory=DelaySpec)
+    loss: LossSpec = field(default_factory=LossSpec)
+    description: str = ""
+    source: str | None = None
+
+    @property
+    def ids(self) -> tuple[int, ...]:
+        """Agent ids, sorted ascending (the order of every array in outputs)."""
+        return tuple(sorted(a.id for a in self.agents))
+
+    @property
+    def orientation_agent_ids(self) -> frozenset[int]:
+        """Ids of the agents that appear in an orientation constraint."""
+        return frozenset(i for o in self.orientation for i in o.agents)
+
+    def agent(self, agent_id: int) -> AgentSpec:
+        """The agent with id ``agent_id``; :class:`KeyError` if there is none."""
+        for a in self.agents:
+            if a.id == agent_id:
+                return a
+        raise KeyError(agent_id)
+
+    def with_overrides(self, **sections: Any) -> FormationSpec:
+        """A copy with whole sections replaced, e.g. ``noise=NoiseSpec(0.1)`` (validated again)."""
+        return validate_spec(replace(self, **sections))
+
+
+# --------------------------------------------------------------------------- parsing helpers
+
+
+def _fail(path: str, message: str) -> SpecError:
+    return SpecError(path, message)
+
+
+def _check_keys(table: Mapping[str, Any], allowed: Sequence[str], path: str) -> None:
+    for key in table:
+        if key not in allowed:
+            hint = difflib.get_close_matches(key, allowed, n=1)
+            where = f"{path}.{key}" if path else key
+            suggestion = f"; did you mean {hint[0]!r}?" if hint else f"; expected one of {', '.join(allowed)}"
+            raise _fail(where, f"unknown key {key!r}{suggestion}")
+
+
+def _table(doc: Mapping[str, Any], key: str, path: str = "") -> Mapping[str, Any]:
+    value = doc.get(key, {})
+    if not isinstance(value, Mapping):
+        raise _fail(_join(path, key), f"expected a table, got {_show(value)}")
+    return value
+
+
+def _join(path: str, key: str) -> str:
+    return f"{path}.{key}" if path else key
+
+
+def _show(value: Any) -> str:
+    text = repr(value)
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
+def _number(value: Any, path: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise _fail(path, f"expected a number, got {_show(value)}")
+    x = float(value)
+    if not math.isfinite(x):
+        raise _fail(path, f"expected a finite number, got {_show(value)}")
+    return x
+
+
+def _positive(value: Any, path: str) -> float:
+    x = _number(value, path)
+    if x <= 0:
+        raise _fail(path, f"expected a number > 0, got {_show(value)}")
+    return x
+
+
+def _integer(value: Any, path: str) -> int:
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise _fail(path, f"expected an integer, got {_show(value)}")
+    return int(value)
+
+
+def _vector(value: Any, length: int, path: str) -> tuple[float, ...]:
+    if not isinstance(value, list):
+        raise _fail(path, f"expected a list of {length} numbers, got {_show(value)}")
+    if len(value) != length:
+        raise _fail(path, f"expected {length} numbers (dimension = {length}), got {len(value)}: {_show(value)}")
+    return tuple(_number(value[k], f"{path}[{k}]") for k in range(length))
+
+
+def _pair(value: Any, path: str) -> tuple[int, int]:
+    if not isinstance(value, list) or len(value) != 2:
+        raise _fail(path, f"expected two agent ids [i, j], got {_show(value)}")
+    i, j = (_integer(v, f"{path}[{k}]") for k, v in enumerate(value))
+    if i == j:
+        raise _fail(path, f"an edge needs two different agents, got {_show(value)}")
+    return i, j
+
+
+def _choice(value: Any, choices: Sequence[str], path: str) -> str:
+    if value not in choices:
+        raise _fail(path, f"expected one of {', '.join(repr(c) for c in choices)}, got {_show(value)}")
+    return str(value)
+
+
+# --------------------------------------------------------------------------- sections
+
+_TOP = ("name", "description", "dimension", "agents", "edges", "orientation",
+        "control", "run", "noise", "delay", "loss")
+_AGENT = ("id", "position", "frame_deg", "frame_rpy_deg", "allow_misaligned")
+
+
+def _parse_agents(raw: Any, dimension: int) -> tuple[AgentSpec, ...]:
+    if not isinstance(raw, list) or not raw:
+        raise _fail("agents", f"expected a non-empty array of [[agents]] tables, got {_show(raw)}")
+    if len(raw) > MAX_AGENTS:
+        raise _fail("agents", f"{len(raw)} agents exceeds the limit of {MAX_AGENTS}")
+    agents: list[AgentSpec] = []
+    seen: set[int] = set()
+    for k, a in enumerate(raw):
+        path = f"agents[{k}]"
+        if not isinstance(a, Mapping):
+            raise _fail(path, f"expected a table, got {_show(a)}")
+        _check_keys(a, _AGENT, path)
+        if "id" not in a:
+            raise _fail(f"{path}.id", "missing (every agent needs a positive integer id)")
+        agent_id = _integer(a["id"], f"{path}.id")
+        if agent_id <= 0:
+            raise _fail(f"{path}.id", f"expected a positive integer, got {agent_id}")
+        if agent_id in seen:
+            raise _fail(f"{path}.id", f"duplicate agent id {agent_id}")
+        seen.add(agent_id)
+        if "position" not in a:
+            raise _fail(f"{path}.position", f"missing (agent {agent_id} needs an initial position)")
+        position = _vector(a["position"], dimension, f"{path}.position")
+        frame_deg: float | None = None
+        frame_rpy: tuple[float, float, float] | None = None
+        if "frame_deg" in a:
+            if dimension != 2:
+                raise _fail(f"{path}.frame_deg", "only for dimension = 2; use frame_rpy_deg = [r, p, y] in 3-D")
+            frame_deg = _number(a["frame_deg"], f"{path}.frame_deg")
+        if "frame_rpy_deg" in a:
+            if dimension != 3:
+                raise _fail(f"{path}.frame_rpy_deg", "only for dimension = 3; use frame_deg in 2-D")
+            r, p, y = _vector(a["frame_rpy_deg"], 3, f"{path}.frame_rpy_deg")
+            frame_rpy = (r, p, y)
+        allow = a.get("allow_misaligned", False)
+        if not isinstance(allow, bool):
+            raise _fail(f"{path}.allow_misaligned", f"expected true or false, got {_show(allow)}")
+        agents.append(AgentSpec(agent_id, position, frame_deg, frame_rpy, allow))
+    return tuple(agents)
+
+
+def _parse_edges(raw: Any, ids: set[int]) -> tuple[EdgeSpec, ...]:
+    if not isinstance(raw, list) or not raw:
+        raise _fail("edges", f"expected a non-empty array of [[edges]] tables, got {_show(raw)}")
+    edges: list[EdgeSpec] = []
+    seen: set[frozenset[int]] = set()
+    for k, e in enumerate(raw):
+        path = f"edges[{k}]"
+        if not isinstance(e, Mapping):
+            raise _fail(path, f"expected a table, got {_show(e)}")
+        _check_keys(e, ("agents", "distance"), path)
+        pair = _pair(e.get("agents"), f"{path}.agents")
+        for i in pair:
+            if i not in ids:
+                raise _fail(f"{path}.agents", f"agent {i} is not defined (known ids: {_ids(ids)})")
+        key = frozenset(pair)
+        if key in seen:
+            raise _fail(f"{path}.agents", f"duplicate edge {list(pair)}")
+        seen.add(key)
+        if "distance" not in e:
+            raise _fail(f"{path}.distance", "missing")
+        edges.append(EdgeSpec(pair, _positive(e["distance"], f"{path}.distance")))
+    return tuple(edges)
+
+
+def _ids(ids: set[int]) -> str:
+    shown = sorted(ids)
+    text = ", ".join(map(str, shown[:12]))
+    return text + (", ..." if len(shown) > 12 else "")
+
+
+def _parse_orientation(raw: Any, dimension: int, edges: tuple[EdgeSpec, ...]) -> tuple[OrientationSpec, ...]:
+    if raw is None:
+        return ()
+    if not isinstance(raw, list):
+        raise _fail("orientation", f"expected an array of [[orientation]] tables, got {_show(raw)}")
+    lengths = {frozenset(e.agents): e.distance for e in edges}
+    out: list[OrientationSpec] = []
+    seen: set[frozenset[int]] = set()
+    for k, o in enumerate(raw):
+        path = f"orientation[{k}]"
+        if not isinstance(o, Mapping):
+            raise _fail(path, f"expected a table, got {_show(o)}")
+        _check_keys(o, ("agents", "vector"), path)
+        pair = _pair(o.get("agents"), f"{path}.agents")
+        key = frozenset(pair)
+        if key not in lengths:
+            raise _fail(f"{path}.agents", f"{list(pair)} is not a shape edge; every orientation edge must also be in [[edges]]")
+        if key in seen:
+            raise _fail(f"{path}.agents", f"duplicate orientation edge {list(pair)}")
+        seen.add(key)
+        if "vector" not in o:
+            raise _fail(f"{path}.vector", "missing (desired p_j - p_i in the world frame)")
+        vector = _vector(o["vector"], dimension, f"{path}.vector")
+        norm = math.sqrt(sum(x * x for x in vector))
+        d = lengths[key]
+        if abs(norm - d) > 1e-9 * max(1.0, d):
+            raise _fail(f"{path}.vector", f"|vector| = {norm:.12g} but the edge distance is {d:.12g}; they must be equal")
+        out.append(OrientationSpec(pair, vector))
+    return tuple(out)
+
+
+def _parse_control(t: Mapping[str, Any]) -> ControlSpec:
+    _check_keys(t, ("shape_gain", "orientation_gain", "max_speed"), "control")
+    c = ControlSpec()
+    max_speed = t.get("max_speed")
+    return ControlSpec(
+        shape_gain=_positive(t.get("shape_gain", c.shape_gain), "control.shape_gain"),
+        orientation_gain=_positive(t.get("orientation_gain", c.orientation_gain), "control.orientation_gain"),
+        max_speed=None if max_speed is None else _positive(max_speed, "control.max_speed"),
+    )
+
+
+def _parse_run(t: Mapping[str, Any]) -> RunSpec:
+    _check_keys(t, ("dt", "duration", "seed", "mode", "on_agent_loss", "tolerance"), "run")
+    r = RunSpec()
+    seed = _integer(t.get("seed", r.seed), "run.seed")
+    if seed < 0:
+        raise _fail("run.seed", f"expected an integer >= 0, got {seed}")
+    run = RunSpec(
+        dt=_positive(t.get("dt", r.dt), "run.dt"),
+        duration=_positive(t.get("duration", r.duration), "run.duration"),
+        seed=seed,
+        mode=_choice(t.get("mode", r.mode), ("lockstep", "realtime"), "run.mode"),  # type: ignore[arg-type]
+        on_agent_loss=_choice(t.get("on_agent_loss", r.on_agent_loss), ("abort", "freeze"), "run.on_agent_loss"),  # type: ignore[arg-type]
+        tolerance=_positive(t.get("tolerance", r.tolerance), "run.tolerance"),
+    )
+    if run.ticks < 1:
+        raise _fail("run.duration", f"duration {run.duration} is shorter than one period dt = {run.dt}")
+    if run.ticks > MAX_TICKS:
+        raise _fail("run.duration", f"{run.ticks} ticks (duration / dt) exceeds the limit of {MAX_TICKS}")
+    return run
+
+
+def _parse_noise(t: Mapping[str, Any]) -> NoiseSpec:
+    _check_keys(t, ("position_sigma",), "noise")
+    sigma = _number(t.get("position_sigma", 0.0), "noise.position_sigma")
+    if sigma < 0:
+        raise _fail("noise.position_sigma", f"expected a number >= 0, got {sigma}")
+    return NoiseSpec(sigma)
+
+
+def _parse_delay(t: Mapping[str, Any]) -> DelaySpec:
+    _check_keys(t, ("steps",), "delay")
+    steps = _integer(t.get("steps", 0), "delay.steps")
+    if not 0 <= steps <= MAX_DELAY_STEPS:
+        raise _fail("delay.steps", f"expected an integer in [0, {MAX_DELAY_STEPS}], got {steps}")
+    return DelaySpec(steps)
+
+
+def _parse_loss(t: Mapping[str, Any]) -> LossSpec:
+    _check_keys(t, ("probability",), "loss")
+    p = _number(t.get("probability", 0.0), "loss.probability")
+    if not 0.0 <= p <= 1.0:
+        raise _fail("loss.probability", f"expected a probability in [0, 1], got {p}")
+    return LossSpec(p)
+
+
+def parse_spec(doc: Mapping[str, Any], source: str | None = None) -> FormationSpec:
+    """Validate a decoded TOML document and return the frozen spec.
+
+    Raises :class:`SpecError` (with ``source`` attached) on the first problem found.
+    """
+    try:
+        _check_keys(doc, _TOP, "")
+        name = doc.get("name")
+        if not isinstance(name, str) or not name.strip():
+            raise _fail("name", f"expected a non-empty string, got {_show(name)}")
+        description = doc.get("description", "")
+        if not isinstance(description, str):
+            raise _fail("description", f"expected a string, got {_show(description)}")
+        if "dimension" not in doc:
+            raise _fail("dimension", "missing (expected 2 or 3)")
+        dimension = doc["dimension"]
+        if isinstance(dimension, bool) or dimension not in (2, 3):
+            raise _fail("dimension", f"expected 2 or 3, got {_show(dimension)}")
+        agents = _parse_agents(doc.get("agents"), dimension)
+        if len(agents) < dimension:
+            raise _fail("agents", f"{len(agents)} agents cannot form a rigid formation in {dimension}-D (need >= {dimension})")
+        edges = _parse_edges(doc.get("edges"), {a.id for a in agents})
+        orientation = _parse_orientation(doc.get("orientation"), dimension, edges)
+        spec = FormationSpec(
+            name=name,
+            dimension=dimension,
+            agents=agents,
+            edges=edges,
+            orientation=orientation,
+            control=_parse_control(_table(doc, "control")),
+            run=_parse_run(_table(doc, "run")),
+            noise=_parse_noise(_table(doc, "noise")),
+            delay=_parse_delay(_table(doc, "delay")),
+            loss=_parse_loss(_table(doc, "loss")),
+            description=description,
+            source=source,
+        )
+        return validate_spec(spec)
+    except SpecError as err:
+        raise err.with_source(source) if source else err from None
+
+
+def validate_spec(spec: FormationSpec) -> FormationSpec:
+    """Cross-field checks that need the whole spec (Assumption 1 on orientation agents)."""
+    oriented = spec.orientation_agent_ids
+    for k, a in enumerate(spec.agents):
+        if a.id not in oriented or a.allow_misaligned:
+            continue
+        if a.frame_deg is not None and a.frame_deg % 360.0 != 0.0:
+            raise _fail(
+                f"agents[{k}].frame_deg",
+                f"orientation agent {a.id} must be aligned with the world frame (Assumption 1), "
+                f"got {a.frame_deg}; set allow_misaligned = true to study compass errors",
+            )
+        if a.frame_rpy_deg is not None and any(x % 360.0 != 0.0 for x in a.frame_rpy_deg):
+            raise _fail(
+                f"agents[{k}].frame_rpy_deg",
+                f"orientation agent {a.id} must be aligned with the world frame (Assumption 1), "
+                f"got {list(a.frame_rpy_deg)}; set allow_misaligned = true to study compass errors",
+            )
+    return spec
+
+
+def load_spec(path: str | Path) -> FormationSpec:
+    """Read and validate the spec file at ``path``."""
+    p = Path(path)
+    source = str(path)
+    try:
+        data = p.read_bytes()
+    except FileNotFoundError:
+        raise SpecError("", "no such file", source) from None
+    except IsADirectoryError:
+        raise SpecError("", "is a directory, expected a .toml spec file", source) from None
+    except OSError as err:
+        raise SpecError("", f"cannot read: {err.strerror}", source) from None
+    try:
+        doc = tomllib.loads(data.decode("utf-8"))
+    except UnicodeDecodeError:
+        raise SpecError("", "not UTF-8 text; expected a TOML spec file", source) from None
+    except tomllib.TOMLDecodeError as err:
+        raise SpecError("", f"invalid TOML: {err}", source) from None
+    return parse_spec(doc, source)
