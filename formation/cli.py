@@ -23,6 +23,7 @@ COMMAND_MODULES = (
     "agents.commands",
     "recording.commands",
     "experiments.commands",
+    "deploy.commands",
 )
 
 

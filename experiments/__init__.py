@@ -1,0 +1,1 @@
+"""Robustness experiments: parameter sweeps over noise, delay, loss and compass error."""

@@ -1,0 +1,1 @@
+"""Rerun adapter: recordings of runs, the default blueprint, and paper-style figures."""
