@@ -1,0 +1,1 @@
+"""Deployment: compose files for containers and multi-host runs."""
