@@ -30,6 +30,14 @@ FloatArray = NDArray[np.float64]
 
 #: Relative tolerance (times the largest distance) below which constraints count as met.
 REALISATION_TOL = 1e-9
+#: A target whose rigidity matrix has a singular value below this (relative) is degenerate. The
+#: realisation meets distances to ~1e-9 relative, so a configuration that is truly degenerate
+#: (collinear, say) is found only within ~sqrt(1e-9) of it: rounding-level tolerances would miss it.
+DEGENERATE_TOL = 1e-4
+#: Above this many degrees of freedom the paper's (incorrect) rate is not computed for comparison.
+PAPER_RATE_MAX_DOF = 600
+#: ``formation check`` lists the target positions of at most this many agents.
+REPORT_MAX_AGENTS = 20
 
 
 @dataclass(frozen=True)
@@ -157,7 +165,7 @@ def analyse(spec: FormationSpec, seed: int = 0) -> Analysis:
         target, residual = full.positions, full.residual
     else:
         target, residual = shape_only.positions, shape_only.residual
-    t_rank = infinitesimal_rank(target, model.edges)
+    t_rank = infinitesimal_rank(target, model.edges, rel_tol=DEGENERATE_TOL)
     if t_rank < required:
         raise IllPosedError(
             "edges",
@@ -188,7 +196,9 @@ def analyse(spec: FormationSpec, seed: int = 0) -> Analysis:
     oriented = bool(model.orient_edges.shape[0])
     F = linearisation(target, model.edges, model.orient_edges, spec.control.shape_gain, spec.control.orientation_gain)
     trivial = expected_null_dimension(n, d, oriented)
-    r = rates(F, trivial, spec.run.dt, paper_linearisation(target, model.edges, model.orient_edges))
+    paper = paper_linearisation(target, model.edges, model.orient_edges, spec.control.shape_gain,
+                                spec.control.orientation_gain) if n * d <= PAPER_RATE_MAX_DOF else None
+    r = rates(F, trivial, spec.run.dt, paper)
     if spec.run.dt >= r.dt_max:
         warnings.append(f"dt = {spec.run.dt} s >= 2/lambda_max(F) = {r.dt_max:.4g} s: the sampled loop is unstable")
     for k, agent_id in enumerate(model.ids):
@@ -218,8 +228,10 @@ def format_report(a: Analysis) -> str:
         f"target          realised, residual {a.target_residual:.2e} m; rank R(target) = {a.target_rank}: "
         f"{'infinitesimally rigid' if a.target_rank == a.required_rank else 'NOT infinitesimally rigid'}",
     ]
-    for k, agent_id in enumerate(m.ids):
+    for k, agent_id in enumerate(m.ids[:REPORT_MAX_AGENTS]):
         lines.append(f"  agent {agent_id:<4d}    target {np.array2string(a.target[k], precision=6, separator=', ')}")
+    if n > REPORT_MAX_AGENTS:
+        lines.append(f"  ... {n - REPORT_MAX_AGENTS} more (formation check --json lists all)")
     if a.oriented:
         lines.append(
             f"orientation     {a.orientation_agents} orientation agents, vectors span {a.orientation_rank}-D"

@@ -8,11 +8,13 @@ Jacobian of the squared-distance map.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.optimize import least_squares
+from scipy.sparse import csr_matrix, diags, identity
+from scipy.sparse.linalg import spsolve
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -56,26 +58,39 @@ def rigid_rank(n: int, d: int) -> int:
     return n * d - trivial_motion_count(n, d)
 
 
-def matrix_rank(matrix: FloatArray, scale: float = 1.0) -> int:
-    """Numerical rank with a tolerance relative to the largest singular value and ``scale``."""
+def matrix_rank(matrix: FloatArray, scale: float = 1.0, rel_tol: float | None = None) -> int:
+    """Numerical rank: singular values above ``rel_tol * max(s_max, scale)`` count.
+
+    The default ``rel_tol`` is rounding level (``1e3 * eps * max(shape)``).
+    """
     if matrix.size == 0:
         return 0
     s = np.linalg.svd(matrix, compute_uv=False)
     if s.size == 0:
         return 0
-    tol = max(matrix.shape) * np.finfo(float).eps * max(float(s[0]), scale) * 1e3
-    return int(np.sum(s > tol))
+    if rel_tol is None:
+        rel_tol = max(matrix.shape) * np.finfo(float).eps * 1e3
+    return int(np.sum(s > rel_tol * max(float(s[0]), scale)))
 
 
-def infinitesimal_rank(positions: FloatArray, edges: IntArray) -> int:
-    """``rank R(p)`` at the given positions."""
+def infinitesimal_rank(positions: FloatArray, edges: IntArray, rel_tol: float | None = None) -> int:
+    """``rank R(p)`` at the given positions (see :func:`matrix_rank` for ``rel_tol``)."""
     scale = float(np.max(np.abs(positions))) if positions.size else 1.0
-    return matrix_rank(rigidity_matrix(positions, edges), scale)
+    return matrix_rank(rigidity_matrix(positions, edges), scale, rel_tol)
 
 
 def generic_rank(edges: IntArray, n: int, d: int, rng: np.random.Generator, trials: int = 3) -> int:
-    """Rank of ``R`` at random configurations (generic rigidity; the max over ``trials``)."""
-    return max(infinitesimal_rank(rng.standard_normal((n, d)), edges) for _ in range(trials))
+    """Rank of ``R`` at a random configuration (generic rigidity).
+
+    A random configuration is generic with probability 1; a deficient rank is confirmed at up
+    to ``trials`` configurations before it is believed (the max is returned).
+    """
+    best = 0
+    for _ in range(trials):
+        best = max(best, infinitesimal_rank(rng.standard_normal((n, d)), edges))
+        if best == rigid_rank(n, d):
+            break
+    return best
 
 
 def trivial_motions(positions: FloatArray) -> FloatArray:
@@ -122,6 +137,45 @@ def constraint_residual(
     return worst
 
 
+def _levenberg_marquardt(
+    residuals: Callable[[FloatArray], FloatArray], jacobian: Callable[[FloatArray], csr_matrix],
+    x0: FloatArray, iterations: int = 200, tol: float = 1e-13,
+) -> FloatArray:
+    """Minimise ``|residuals(x)|^2`` by Levenberg-Marquardt with sparse normal equations.
+
+    Each step solves ``(J^T J + mu diag(J^T J) + mu I) dx = -J^T r`` with SuperLU; the damping
+    ``mu`` shrinks after a successful step and grows after a rejected one. Near a solution of
+    full rank the convergence is quadratic (Gauss-Newton).
+    """
+    x = x0.copy()
+    r = residuals(x)
+    cost = float(r @ r)
+    mu = 1e-3
+    eye = identity(x.size, format="csc")
+    for _ in range(iterations):
+        if np.max(np.abs(r), initial=0.0) <= tol:
+            break
+        J = jacobian(x)
+        A = (J.T @ J).tocsc()
+        g = J.T @ r
+        diag = diags(A.diagonal(), format="csc")
+        while True:
+            step = spsolve(A + mu * diag + mu * eye, -g)
+            x_new = x + step
+            r_new = residuals(x_new)
+            cost_new = float(r_new @ r_new)
+            if np.isfinite(cost_new) and cost_new < cost:
+                x, r, cost = x_new, r_new, cost_new
+                mu = max(mu / 5.0, 1e-12)
+                break
+            mu *= 8.0
+            if mu > 1e12:
+                return x
+        if float(np.max(np.abs(step))) <= 1e-15 * max(1.0, float(np.max(np.abs(x)))):
+            break
+    return x
+
+
 def realise(
     start: FloatArray, edges: IntArray, distances: FloatArray,
     orient_edges: IntArray, orient_vectors: FloatArray,
@@ -129,35 +183,53 @@ def realise(
 ) -> Realisation:
     """Find positions meeting every distance and orientation constraint (Definition 2).
 
-    Levenberg-Marquardt-type least squares (scipy's trust-region reflective solver) on the
-    residuals ``(|z_k|^2 - d_k^2) / (2 d_k)`` and ``z_o - v_o``, with the centroid pinned to that of
-    ``start``; first from ``start`` (so the realisation found is the one near the initial
-    formation), then from random starts. Returns the best configuration found; its
-    ``residual <= tol * scale`` means the constraints are realisable.
+    Levenberg-Marquardt (sparse, :func:`_levenberg_marquardt`) on the residuals
+    ``(|z_k|^2 - d_k^2) / (2 d_k)`` (~ ``|z_k| - d_k`` near a solution) and ``z_o - v_o``, with the
+    centroid pinned to that of ``start``; first from ``start`` (so the realisation found is the one
+    the initial formation is near), then from random starts. Returns the best configuration
+    found; ``residual <= tol * scale`` means the constraints are realisable.
     """
     n, d = start.shape
     centroid = start.mean(axis=0)
     scale = max(float(distances.max()), 1.0)
+    m, mo = edges.shape[0], orient_edges.shape[0]
+    rows_e = np.repeat(np.arange(m), 2 * d)
+    cols_e = (edges[:, :, None] * d + np.arange(d)).reshape(-1)
+    rows_o = m + np.repeat(np.arange(mo * d), 2)
+    cols_o = np.stack([orient_edges[:, None, 0] * d + np.arange(d), orient_edges[:, None, 1] * d + np.arange(d)],
+                      axis=-1).reshape(-1)
+    rows_c = m + mo * d + np.tile(np.arange(d), n)
+    cols_c = np.arange(n * d)
+    rows = np.concatenate([rows_e, rows_o, rows_c])
+    cols = np.concatenate([cols_e, cols_o, cols_c])
+    vals_o = np.tile([-1.0, 1.0], mo * d)
+    vals_c = np.full(n * d, 1.0 / n)
+    shape = (m + mo * d + d, n * d)
 
     def residuals(x: FloatArray) -> FloatArray:
         p = x.reshape(n, d)
         z = edge_vectors(p, edges)
         parts = [(np.sum(z * z, axis=1) - distances**2) / (2.0 * distances)]
-        if orient_edges.shape[0]:
+        if mo:
             parts.append((edge_vectors(p, orient_edges) - orient_vectors).reshape(-1))
         parts.append(p.mean(axis=0) - centroid)
         return np.concatenate(parts)
 
+    def jacobian(x: FloatArray) -> csr_matrix:
+        """Sparse Jacobian of ``residuals``: each edge row holds -z/d at the tail and +z/d at the head."""
+        z = edge_vectors(x.reshape(n, d), edges) / distances[:, None]
+        vals_e = np.concatenate([-z, z], axis=1).reshape(-1)
+        return csr_matrix((np.concatenate([vals_e, vals_o, vals_c]), (rows, cols)), shape=shape)
+
     best: Realisation | None = None
     for attempt in range(attempts):
         if attempt == 0:
-            x0 = start.reshape(-1).astype(float)
             if np.ptp(start, axis=0).max() < 1e-12:  # all at one point: the gradient vanishes
                 continue
+            x0 = start.reshape(-1).astype(float)
         else:
             x0 = (centroid + scale * rng.standard_normal((n, d))).reshape(-1)
-        sol = least_squares(residuals, x0, method="trf", xtol=1e-15, ftol=1e-15, gtol=1e-15, max_nfev=2000)
-        p = sol.x.reshape(n, d)
+        p = _levenberg_marquardt(residuals, jacobian, x0, tol=1e-14 * scale).reshape(n, d)
         res = constraint_residual(p, edges, distances, orient_edges, orient_vectors)
         if best is None or res < best.residual:
             best = Realisation(p, res, attempt + 1)

@@ -51,11 +51,18 @@ def linearisation(
     return out
 
 
-def paper_linearisation(target: FloatArray, edges: IntArray, orient_edges: IntArray) -> FloatArray:
-    """The paper's ``R^T R + L_o kron I_d`` (unit gains), kept to show the discrepancy."""
+def paper_linearisation(
+    target: FloatArray, edges: IntArray, orient_edges: IntArray,
+    shape_gain: float = 1.0, orientation_gain: float = 1.0,
+) -> FloatArray:
+    """The paper's ``R^T R + L_o kron I_d`` (with the gains: ``k_s R^T R + k_o L_o kron I_d``).
+
+    Kept to show the discrepancy with :func:`linearisation`: the shape block is half the true one.
+    """
     n, d = target.shape
     R = rigidity_matrix(target, edges)
-    out: FloatArray = R.T @ R + np.kron(orientation_laplacian(orient_edges, n), np.eye(d))
+    out: FloatArray = shape_gain * (R.T @ R)
+    out += orientation_gain * np.kron(orientation_laplacian(orient_edges, n), np.eye(d))
     return out
 
 

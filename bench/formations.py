@@ -1,0 +1,38 @@
+"""Generated benchmark formations: a triangulated strip of n agents (minimally rigid, 2n - 3 edges).
+
+Agent k (1-based) sits on a triangular lattice of side ``side`` metres; it is joined to agents
+k-1 and k-2, a Henneberg construction, so the graph is minimally rigid in 2-D. Edge (1, 2)
+carries the orientation constraint. Initial positions are the target perturbed by a seeded
+Gaussian of ``jitter`` metres, so the run converges to the prescribed target.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def strip_positions(n: int, side: float = 2.0) -> np.ndarray:
+    """Target positions (n, 2) of the strip: two rows of a triangular lattice."""
+    k = np.arange(n)
+    x = side * k / 2.0
+    y = np.where(k % 2 == 0, 0.0, side * np.sqrt(3.0) / 2.0)
+    return np.stack([x, y], axis=1)
+
+
+def strip_spec(n: int, ticks: int, dt: float = 0.01, jitter: float = 0.1, seed: int = 0, side: float = 2.0) -> str:
+    """TOML text of the strip formation with ``n`` >= 3 agents and ``ticks`` periods."""
+    rng = np.random.default_rng(seed)
+    target = strip_positions(n, side)
+    start = target + jitter * rng.standard_normal(target.shape)
+    lines = [f'name = "strip-{n}"', "dimension = 2", ""]
+    for i, p in enumerate(start, start=1):
+        lines += ["[[agents]]", f"id = {i}", f"position = [{float(p[0])!r}, {float(p[1])!r}]", ""]
+    for j in range(1, n):
+        for i in (j - 1, j - 2):
+            if i >= 0:
+                dist = float(np.linalg.norm(target[j] - target[i]))
+                lines += ["[[edges]]", f"agents = [{i + 1}, {j + 1}]", f"distance = {dist!r}", ""]
+    v = target[1] - target[0]
+    lines += ["[[orientation]]", "agents = [1, 2]", f"vector = [{float(v[0])!r}, {float(v[1])!r}]", ""]
+    lines += ["[run]", f"dt = {dt}", f"duration = {ticks * dt!r}", f"seed = {seed}", ""]
+    return "\n".join(lines)

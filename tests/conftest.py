@@ -1,0 +1,46 @@
+"""Shared fixtures: the paper's specs as editable dicts, and the CLI run in-process."""
+
+from __future__ import annotations
+
+import copy
+import tomllib
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from formation.cli import main
+from tests.tomlwriter import dumps
+
+ROOT = Path(__file__).resolve().parent.parent
+SPECS = ROOT / "specs"
+
+
+def spec_dict(name: str) -> dict[str, Any]:
+    """A paper spec (``specs/<name>.toml``) as a fresh mutable dict."""
+    return copy.deepcopy(tomllib.loads((SPECS / f"{name}.toml").read_text()))
+
+
+@pytest.fixture
+def write_spec(tmp_path: Path) -> Callable[[dict[str, Any], str], Path]:
+    """Write a spec dict to ``tmp_path/<name>.toml`` and return the path."""
+
+    def write(doc: dict[str, Any], name: str = "spec") -> Path:
+        path = tmp_path / f"{name}.toml"
+        path.write_text(dumps(doc))
+        return path
+
+    return write
+
+
+@pytest.fixture
+def cli(capsys: pytest.CaptureFixture[str]) -> Callable[..., tuple[int, str, str]]:
+    """Run ``formation ARGS`` in-process: returns (exit code, stdout, stderr)."""
+
+    def run(*args: str) -> tuple[int, str, str]:
+        code = main(list(args))
+        out, err = capsys.readouterr()
+        return code, out, err
+
+    return run

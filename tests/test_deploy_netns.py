@@ -1,0 +1,289 @@
+"""Several hosts on one machine: the router and the agents in separate Linux network namespaces.
+
+Test bed (created here, removed at the end whatever happens; names start with ``fmtest``,
+addresses are in 10.231.0.0/24 and exist only inside these namespaces, so no traffic leaves them)::
+
+    fmtest-r  (router + coordinator)   bridge fmtest-br 10.231.0.1/24
+       |- veth fmtest-va <-> fmtest-a0  fmtest-a  10.231.0.11  agents 1, 2
+       |- veth fmtest-vb <-> fmtest-b0  fmtest-b  10.231.0.12  agents 3, 4
+
+Every process runs as ``ip netns exec NS python -m formation ...`` and connects to
+``tcp/10.231.0.1:PORT`` as it would across machines. A lockstep run (noise, delay and loss
+included) must reproduce ``formation simulate`` to 1e-9. A real-time run then loses the link of
+``fmtest-b`` for about a second: agents 3 and 4 report stale or lost readings and the
+coordinator sees their commands go stale, but the run completes (the Zenoh lease is set longer
+than the outage, as docs/deployment.md advises for real networks) and the formation recovers.
+Skipped, with the reason, where network namespaces cannot be created (not root, no ``ip``).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+import tomllib
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+SPEC = ROOT / "specs" / "rectangle_2d.toml"
+PREFIX = "fmtest"
+NS_ROUTER, NS_A, NS_B = f"{PREFIX}-r", f"{PREFIX}-a", f"{PREFIX}-b"
+BRIDGE = f"{PREFIX}-br"
+ROUTER_IP = "10.231.0.1"
+HOSTS = {NS_A: ("10.231.0.11", f"{PREFIX}-va", f"{PREFIX}-a0", (1, 2)),
+         NS_B: ("10.231.0.12", f"{PREFIX}-vb", f"{PREFIX}-b0", (3, 4))}
+#: Router port inside the namespaces (they have their own port space; still in this file's range).
+PORT = 37947
+ENDPOINT = f"tcp/{ROUTER_IP}:{PORT}"
+
+
+def ip(*args: str, check: bool = True) -> subprocess.CompletedProcess[str]:
+    done = subprocess.run(["ip", *args], capture_output=True, text=True, timeout=30, stdin=subprocess.DEVNULL)
+    if check and done.returncode != 0:
+        raise AssertionError(f"ip {' '.join(args)}: {done.stderr.strip()}")
+    return done
+
+
+def our_namespaces() -> list[str]:
+    listing = ip("netns", "list", check=False).stdout
+    return [line.split()[0] for line in listing.splitlines() if line.split() and line.split()[0].startswith(PREFIX)]
+
+
+def remove_testbed() -> None:
+    """Delete every ``fmtest*`` namespace (killing what still runs in it) and host link."""
+    for ns in our_namespaces():
+        for pid in ip("netns", "pids", ns, check=False).stdout.split():
+            try:
+                os.kill(int(pid), signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+        ip("netns", "del", ns, check=False)
+    for line in ip("-o", "link", "show", check=False).stdout.splitlines():
+        name = line.split(":")[1].strip().split("@")[0] if ":" in line else ""
+        if name.startswith(PREFIX):
+            ip("link", "del", name, check=False)
+
+
+def namespaces_unavailable() -> str | None:
+    """Why the test bed cannot be built here, or None."""
+    if sys.platform != "linux":
+        return "network namespaces need Linux"
+    if shutil.which("ip") is None:
+        return "the `ip` command (iproute2) is not installed"
+    if os.geteuid() != 0:
+        return "creating network namespaces needs root"
+    probe = f"{PREFIX}-probe"
+    ip("netns", "del", probe, check=False)
+    done = ip("netns", "add", probe, check=False)
+    if done.returncode != 0:
+        return f"`ip netns add` failed: {done.stderr.strip()}"
+    ip("netns", "del", probe, check=False)
+    return None
+
+
+@pytest.fixture(scope="module")
+def testbed() -> Iterator[None]:
+    reason = namespaces_unavailable()
+    if reason is not None:
+        pytest.skip(reason)
+    remove_testbed()  # leftovers of an earlier, killed run
+    try:
+        for ns in (NS_ROUTER, NS_A, NS_B):
+            ip("netns", "add", ns)
+            ip("-n", ns, "link", "set", "lo", "up")
+        ip("-n", NS_ROUTER, "link", "add", BRIDGE, "type", "bridge")
+        ip("-n", NS_ROUTER, "addr", "add", f"{ROUTER_IP}/24", "dev", BRIDGE)
+        ip("-n", NS_ROUTER, "link", "set", BRIDGE, "up")
+        for ns, (addr, port_side, host_side, _) in HOSTS.items():
+            # both ends are created inside our namespaces: nothing appears in the host's namespace
+            ip("-n", NS_ROUTER, "link", "add", port_side, "type", "veth", "peer", "name", host_side, "netns", ns)
+            ip("-n", NS_ROUTER, "link", "set", port_side, "master", BRIDGE)
+            ip("-n", NS_ROUTER, "link", "set", port_side, "up")
+            ip("-n", ns, "addr", "add", f"{addr}/24", "dev", host_side)
+            ip("-n", ns, "link", "set", host_side, "up")
+        yield
+    finally:
+        remove_testbed()
+        assert our_namespaces() == []
+
+
+@dataclass
+class Proc:
+    role: str
+    ns: str
+    proc: subprocess.Popen[bytes]
+    log: Path
+
+
+class Cluster:
+    """Processes started in the namespaces; :meth:`close` kills and reaps whatever is left."""
+
+    def __init__(self, logs: Path) -> None:
+        self.logs = logs
+        self.procs: list[Proc] = []
+
+    def start(self, role: str, ns: str, *args: str) -> Proc:
+        log = self.logs / f"{role}.log"
+        with log.open("wb") as f:
+            proc = subprocess.Popen(["ip", "netns", "exec", ns, sys.executable, "-m", "formation", *args],
+                                    cwd=ROOT, stdin=subprocess.DEVNULL, stdout=f, stderr=subprocess.STDOUT,
+                                    start_new_session=True)
+        p = Proc(role, ns, proc, log)
+        self.procs.append(p)
+        return p
+
+    def tail(self) -> str:
+        return "\n".join(f"--- {p.role} ({p.ns}) rc={p.proc.returncode}\n{p.log.read_text(errors='replace')[-1500:]}"
+                         for p in self.procs)
+
+    def close(self) -> None:
+        for p in self.procs:
+            if p.proc.poll() is None:
+                os.killpg(p.proc.pid, signal.SIGKILL)
+        for p in self.procs:
+            p.proc.wait(timeout=10)
+            with pytest.raises(ProcessLookupError):
+                os.killpg(p.proc.pid, 0)
+
+
+@pytest.fixture
+def cluster(tmp_path: Path) -> Iterator[Cluster]:
+    c = Cluster(tmp_path)
+    try:
+        yield c
+    finally:
+        c.close()
+
+
+def write_spec(path: Path, duration: float, extra: str = "") -> Path:
+    text = SPEC.read_text().replace("duration = 60.0", f"duration = {duration}")
+    assert f"duration = {duration}" in text
+    path.write_text(text + extra)
+    return path
+
+
+def start_run(cluster: Cluster, spec: Path, out: Path, run_id: str, mode: str, lease_ms: int) -> Proc:
+    """Router and coordinator in ``fmtest-r``, two agents in each of ``fmtest-a`` and ``fmtest-b``."""
+    lease = ["--lease-ms", str(lease_ms)]
+    cluster.start("router", NS_ROUTER, "router", "--listen", ENDPOINT, *lease)
+    common = ["--connect", ENDPOINT, "--run-id", run_id, "--no-record", *lease]
+    coordinator = cluster.start("coordinator", NS_ROUTER, "coordinator", str(spec), "--out", str(out),
+                                "--mode", mode, "--quiet", "--wait-agents", "60", *common)
+    for ns, (_, _, _, agents) in HOSTS.items():
+        for i in agents:
+            cluster.start(f"agent-{i}", ns, "agent", str(spec), "--id", str(i), *common)
+    return coordinator
+
+
+def finish_run(cluster: Cluster, coordinator: Proc, timeout_s: float) -> None:
+    """The coordinator completes, every agent leaves by itself with 0, the router stops on SIGINT."""
+    coordinator.proc.wait(timeout=timeout_s)
+    assert coordinator.proc.returncode == 0, cluster.tail()
+    for p in cluster.procs:
+        if p.role.startswith("agent-"):
+            p.proc.wait(timeout=15)
+            assert p.proc.returncode == 0, cluster.tail()
+    router = next(p for p in cluster.procs if p.role == "router")
+    router.proc.send_signal(signal.SIGINT)
+    router.proc.wait(timeout=15)
+    assert router.proc.returncode == 0, cluster.tail()
+
+
+def net_namespace(pid: int) -> str:
+    return os.readlink(f"/proc/{pid}/ns/net")
+
+
+def distance_errors(spec_path: Path, p: np.ndarray) -> np.ndarray:
+    """max_k | |p_i - p_j| - d_k | per sample, from the TOML's edges (independent of the project's code)."""
+    doc = tomllib.loads(spec_path.read_text())
+    row = {a["id"]: k for k, a in enumerate(sorted(doc["agents"], key=lambda a: a["id"]))}
+    errs = [np.abs(np.linalg.norm(p[:, row[e["agents"][0]]] - p[:, row[e["agents"][1]]], axis=-1) - e["distance"])
+            for e in doc["edges"]]
+    return np.max(np.array(errs), axis=0)
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(180)
+def test_lockstep_across_namespaces_equals_the_reference(testbed: None, cluster: Cluster, tmp_path: Path) -> None:
+    spec = write_spec(tmp_path / "spec.toml", 1.5,
+                      "\n[noise]\nposition_sigma = 0.01\n\n[delay]\nsteps = 2\n\n[loss]\nprobability = 0.1\n")
+    out = tmp_path / "lockstep"
+    coordinator = start_run(cluster, spec, out, "fmtest-lockstep", "lockstep", lease_ms=1000)
+    time.sleep(1.0)
+    # the processes really live in three different network namespaces
+    by_role = {p.role: p for p in cluster.procs}
+    spaces = {role: net_namespace(p.proc.pid) for role, p in by_role.items() if p.proc.poll() is None}
+    assert len(spaces) == 6, cluster.tail()
+    assert spaces["router"] == spaces["coordinator"]
+    assert spaces["agent-1"] == spaces["agent-2"] != spaces["agent-3"] == spaces["agent-4"]
+    assert len({spaces["router"], spaces["agent-1"], spaces["agent-3"], net_namespace(os.getpid())}) == 4
+
+    finish_run(cluster, coordinator, timeout_s=120)
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["completed"] is True and summary["ticks"] == 150
+    assert {k: v["pid"] for k, v in summary["processes"].items()} == {
+        role: p.proc.pid for role, p in by_role.items() if role != "router"}
+
+    ref = tmp_path / "reference"
+    sim = subprocess.run([sys.executable, "-m", "formation", "simulate", str(spec), "--out", str(ref), "--no-record",
+                          "--quiet"], capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert sim.returncode == 0, sim.stderr
+    a, b = np.load(out / "trajectory.npz"), np.load(ref / "trajectory.npz")
+    assert a["p"].shape == b["p"].shape == (151, 4, 2)
+    assert float(np.max(np.abs(a["p"] - b["p"]))) <= 1e-9
+    assert summary["lost_readings"] == json.loads((ref / "summary.json").read_text())["lost_readings"]
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(180)
+def test_realtime_survives_a_link_outage_and_recovers(testbed: None, cluster: Cluster, tmp_path: Path) -> None:
+    duration = 10.0
+    spec = write_spec(tmp_path / "spec.toml", duration)
+    out = tmp_path / "realtime"
+    # a lease longer than the outage (plus TCP's retransmission back-off), as on a real network
+    coordinator = start_run(cluster, spec, out, "fmtest-realtime", "realtime", lease_ms=10_000)
+    checkpoint = out / "trajectory.npz"
+    deadline = time.monotonic() + 60
+    while not checkpoint.exists():  # written about 2 s after tick 0
+        assert coordinator.proc.poll() is None and time.monotonic() < deadline, cluster.tail()
+        time.sleep(0.02)
+    _, _, cut, _ = HOSTS[NS_B]
+    ip("-n", NS_B, "link", "set", cut, "down")
+    down_at = time.monotonic()
+    time.sleep(1.0)
+    ip("-n", NS_B, "link", "set", cut, "up")
+    outage = time.monotonic() - down_at
+    t_cut = float(np.load(checkpoint)["t"][-1])
+
+    finish_run(cluster, coordinator, timeout_s=90)
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["completed"] is True and summary["status"] == "completed", summary["error"]
+    assert summary["mode"] == "realtime" and summary["lost_agents"] == {}
+    agents = summary["agents"]
+    missed = {i: agents[str(i)]["stale_readings"] + agents[str(i)]["lost_readings"] for i in (1, 2, 3, 4)}
+    stale_commands = {i: agents[str(i)]["stale_commands"] for i in (1, 2, 3, 4)}
+    # ~1 s without the router at 100 Hz: far more than 50 missed readings and stale commands each
+    for i in (3, 4):
+        assert missed[i] >= 50, (missed, stale_commands, outage)
+        assert stale_commands[i] >= 50, (missed, stale_commands, outage)
+
+    data = np.load(out / "trajectory.npz")
+    t, err = data["t"], distance_errors(spec, data["p"])
+    assert abs(t[-1] - duration) < 1e-9
+    after = t >= t_cut + outage
+    peak = float(np.max(err[after]))
+    final = float(err[-1])
+    print(f"outage {outage:.2f} s at sim time {t_cut:.2f} s; missed readings {missed}; stale commands "
+          f"{stale_commands}; max |e| after the outage {peak:.3e} m, final {final:.3e} m")
+    assert final <= 5e-3, (final, peak, t_cut)
+    assert final <= 0.5 * peak, (final, peak, t_cut)
+    assert summary["max_distance_error"] == pytest.approx(final, rel=1e-9)

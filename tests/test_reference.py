@@ -1,0 +1,259 @@
+"""The reference simulator against the paper's results, Lemmas 1-2, the predicted rates and an
+independent per-agent implementation of the discrete-time semantics (README)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from formation.analysis import analyse
+from formation.frames import STREAM_LOSS, STREAM_NOISE, agent_rng, rotation_2d
+from formation.metrics import target_errors
+from formation.model import compile_model
+from formation.reference import simulate
+from formation.sensing import SensorStreams
+from formation.spec import FormationSpec, load_spec, parse_spec
+from tests.conftest import ROOT, SPECS, spec_dict
+
+RECT = SPECS / "rectangle_2d.toml"
+
+
+def run(spec: FormationSpec, ticks: int | None = None) -> np.ndarray:
+    return simulate(compile_model(spec), ticks=ticks).p
+
+
+def test_rectangle_reaches_the_prescribed_target_with_the_centroid_preserved() -> None:
+    p = run(load_spec(RECT))
+    final = p[-1]
+    assert np.allclose(final[1] - final[0], [0.0, 3.0], atol=1e-8)
+    assert np.allclose(final[3] - final[0], [4.0, 0.0], atol=1e-8)
+    assert np.allclose(final[2] - final[0], [4.0, 3.0], atol=1e-8)
+    # Lemma 1, in discrete time as well: sum of world commands is zero at every tick
+    assert np.allclose(p.mean(axis=1), [1.75, 1.75], atol=1e-12)
+
+
+def test_shape_only_reaches_the_shape_but_not_a_prescribed_orientation() -> None:
+    spec = load_spec(SPECS / "rectangle_2d_shape_only.toml")
+    p = run(spec)
+    final = p[-1]
+    pairs = {(0, 1): 3.0, (2, 3): 3.0, (1, 2): 4.0, (0, 3): 4.0, (0, 2): 5.0, (1, 3): 5.0}  # (2,4) is no edge
+    for (i, j), dist in pairs.items():
+        assert np.linalg.norm(final[i] - final[j]) == pytest.approx(dist, abs=1e-9)
+    assert np.allclose(p.mean(axis=1), [1.75, 1.75], atol=1e-12)
+    angle = np.degrees(np.arctan2(*(final[1] - final[0])[::-1]))
+    assert abs(angle - 90.0) > 1.0  # the edge (1,2) ends up rotated away from the y-axis
+
+
+def test_tetrahedron_reaches_its_prescribed_edge_directions() -> None:
+    p = run(load_spec(SPECS / "tetrahedron_3d.toml"))
+    rel = p[-1] - p[-1][0]
+    assert np.allclose(rel, [[0, 0, 0], [2, 0, 0], [0, 2, 0], [0, 0, 2]], atol=1e-8)
+    assert np.allclose(p.mean(axis=1), p[0].mean(axis=0), atol=1e-12)
+
+
+@pytest.mark.parametrize("name", ["rectangle_2d", "rectangle_2d_shape_only", "tetrahedron_3d"])
+def test_measured_rate_matches_the_linearisation(name: str) -> None:
+    spec = load_spec(SPECS / f"{name}.toml")
+    a = analyse(spec)
+    traj = simulate(a.model)
+    err = target_errors(a.model, a.target, traj.p)
+    window = (err < 1e-3 * err[0]) & (err > 1e-10)
+    slope = -np.polyfit(traj.t[window], np.log(err[window]), 1)[0]
+    assert slope == pytest.approx(a.rates.discrete, rel=0.02)
+    # the paper's expression, sampled the same way, is not what the system does (without
+    # orientation control it is wrong by a factor of about two)
+    assert a.rates.paper is not None
+    paper_discrete = -np.log(abs(1 - spec.run.dt * a.rates.paper)) / spec.run.dt
+    if name == "rectangle_2d_shape_only":
+        assert abs(slope - paper_discrete) / slope > 0.4
+
+
+def with_frames(doc: dict[str, Any], frames: dict[int, float]) -> FormationSpec:
+    for agent in doc["agents"]:
+        if agent["id"] in frames:
+            agent["frame_deg"] = frames[agent["id"]]
+    return parse_spec(doc)
+
+
+def test_lemma2_frames_of_non_orientation_agents_do_not_matter() -> None:
+    base = with_frames(spec_dict("rectangle_2d"), {3: 0.0, 4: 0.0})
+    rotated = with_frames(spec_dict("rectangle_2d"), {3: 137.0, 4: -71.5})
+    random_a = parse_spec(spec_dict("rectangle_2d") | {"run": {"seed": 11, "duration": 10.0}})
+    random_b = parse_spec(spec_dict("rectangle_2d") | {"run": {"seed": 12, "duration": 10.0}})
+    assert not np.allclose(compile_model(random_a).frames, compile_model(random_b).frames)
+    p0 = run(base, ticks=1000)
+    assert np.max(np.abs(run(rotated, ticks=1000) - p0)) < 1e-12
+    assert np.max(np.abs(run(random_a) - p0)) < 1e-12
+    assert np.max(np.abs(run(random_b) - p0)) < 1e-12
+
+
+def test_a_common_compass_error_rotates_the_whole_formation_by_that_angle() -> None:
+    delta = 7.0
+    doc = spec_dict("rectangle_2d")
+    for agent in doc["agents"][:2]:
+        agent.update(frame_deg=delta, allow_misaligned=True)
+    final = run(parse_spec(doc))[-1]
+    expected = rotation_2d(delta) @ np.array([0.0, 3.0])
+    assert np.allclose(final[1] - final[0], expected, atol=1e-8)
+
+
+def independent_simulation(spec: FormationSpec) -> np.ndarray:
+    """The README's discrete-time semantics, written out per agent with plain loops.
+
+    Shares nothing with the simulator but the random streams and the frames.
+    """
+    model = compile_model(spec)
+    ids = [int(i) for i in model.ids]
+    n, d = model.n, model.d
+    tau, sigma, ploss = spec.delay.steps, spec.noise.position_sigma, spec.loss.probability
+    ks, ko, dt, vmax = spec.control.shape_gain, spec.control.orientation_gain, spec.run.dt, spec.control.max_speed
+    nbrs: dict[int, list[int]] = {i: [] for i in range(n)}
+    dist = {}
+    for e in spec.edges:
+        a, b = ids.index(e.agents[0]), ids.index(e.agents[1])
+        nbrs[a].append(b)
+        nbrs[b].append(a)
+        dist[(a, b)] = dist[(b, a)] = e.distance
+    want = {}
+    for o in spec.orientation:
+        a, b = ids.index(o.agents[0]), ids.index(o.agents[1])
+        want[(a, b)] = np.array(o.vector)
+        want[(b, a)] = -np.array(o.vector)
+    noise_rng = [agent_rng(spec.run.seed, ids[i], STREAM_NOISE) for i in range(n)]
+    loss_rng = [agent_rng(spec.run.seed, ids[i], STREAM_LOSS) for i in range(n)]
+    hist = [model.positions0.copy()]
+    held: dict[tuple[int, int], np.ndarray] = {}
+    for k in range(spec.run.ticks):
+        p = hist[-1]
+        src = hist[max(k - tau, 0)]
+        new = p.copy()
+        for i in range(n):
+            Q = model.frames[i].T
+            js = sorted(nbrs[i])
+            w = sigma * noise_rng[i].standard_normal((len(js), d)) if sigma > 0 else np.zeros((len(js), d))
+            lost = loss_rng[i].random(len(js)) < ploss if ploss > 0 else np.zeros(len(js), bool)
+            u = np.zeros(d)
+            for s, j in enumerate(js):
+                if k == 0 or not lost[s]:
+                    held[(i, j)] = src[j]
+                z = Q @ (held[(i, j)] - p[i]) + w[s]
+                u += ks * (z @ z - dist[(i, j)] ** 2) * z
+                if (i, j) in want:
+                    u += ko * (z - want[(i, j)])
+            v = model.frames[i] @ u
+            if vmax is not None and np.linalg.norm(v) > vmax:
+                v = v * vmax / np.linalg.norm(v)
+            new[i] = p[i] + dt * v
+        hist.append(new)
+    return np.array(hist)
+
+
+@pytest.mark.parametrize(
+    "changes",
+    [
+        {},
+        {"noise": {"position_sigma": 0.05}},
+        {"delay": {"steps": 3}},
+        {"loss": {"probability": 0.3}},
+        {"noise": {"position_sigma": 0.02}, "delay": {"steps": 2}, "loss": {"probability": 0.2},
+         "control": {"shape_gain": 0.8, "orientation_gain": 1.5, "max_speed": 0.5}},
+        {"loss": {"probability": 1.0}},
+    ],
+    ids=["nominal", "noise", "delay", "loss", "all", "all-lost"],
+)
+def test_reference_equals_an_independent_per_agent_implementation(changes: dict[str, Any]) -> None:
+    doc = spec_dict("rectangle_2d") | changes
+    doc["run"] = {"dt": 0.01, "duration": 3.0, "seed": 4}
+    spec = parse_spec(doc)
+    assert np.max(np.abs(simulate(compile_model(spec)).p - independent_simulation(spec))) < 1e-12
+
+
+def test_tetrahedron_with_everything_equals_the_independent_implementation() -> None:
+    doc = spec_dict("tetrahedron_3d") | {"noise": {"position_sigma": 0.01}, "delay": {"steps": 1},
+                                         "loss": {"probability": 0.1}}
+    doc["run"] = {"dt": 0.01, "duration": 2.0, "seed": 9}
+    spec = parse_spec(doc)
+    assert np.max(np.abs(simulate(compile_model(spec)).p - independent_simulation(spec))) < 1e-12
+
+
+def test_same_seed_same_trajectory_other_seed_other_trajectory() -> None:
+    doc = spec_dict("rectangle_2d") | {"noise": {"position_sigma": 0.05}, "loss": {"probability": 0.2}}
+    doc["run"] = {"duration": 5.0, "seed": 1}
+    a, b = run(parse_spec(doc)), run(parse_spec(doc))
+    assert np.array_equal(a, b)
+    doc["run"]["seed"] = 2
+    assert not np.allclose(a, run(parse_spec(doc)))
+
+
+def test_block_draws_equal_tick_by_tick_draws() -> None:
+    bulk = SensorStreams(3, 7, 4, 3, 0.1, 0.5)
+    single = SensorStreams(3, 7, 4, 3, 0.1, 0.5)
+    noise, lost = bulk.draw(300)
+    for t in range(300):
+        n1, l1 = single.draw(1)
+        assert np.array_equal(n1[0], noise[t])
+        assert np.array_equal(l1[0], lost[t])
+
+
+def test_max_speed_is_respected() -> None:
+    doc = spec_dict("rectangle_2d") | {"control": {"max_speed": 0.25}}
+    doc["run"] = {"duration": 5.0}
+    p = run(parse_spec(doc))
+    speed = np.linalg.norm(np.diff(p, axis=0), axis=-1) / 0.01
+    assert speed.max() <= 0.25 * (1 + 1e-12)
+    assert speed.max() > 0.2  # the limit is active at the start
+
+
+def test_core_imports_neither_zenoh_nor_rerun() -> None:
+    code = (
+        "import sys\n"
+        "import formation, formation.spec, formation.model, formation.frames, formation.rigidity, "
+        "formation.theory, formation.control, formation.sensing, formation.kinematics, formation.reference, "
+        "formation.metrics, formation.analysis, formation.outputs, formation.commands\n"
+        "bad = sorted(m for m in sys.modules if m.split('.')[0] in ('zenoh', 'rerun', 'rerun_bindings'))\n"
+        "print(','.join(bad))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=ROOT)
+    assert out.stdout.strip() == ""
+
+
+def test_simulate_writes_the_output_contract(tmp_path: Path, cli: Callable[..., tuple[int, str, str]]) -> None:
+    code, out, err = cli("simulate", str(RECT), "--out", str(tmp_path), "--no-record")
+    assert code == 0, err
+    assert "converged" in out
+    s = json.loads((tmp_path / "summary.json").read_text())
+    for key in ("spec", "backend", "dimension", "ids", "dt", "ticks", "initial_positions", "final_positions",
+                "target_positions", "centroid_initial", "centroid_final", "max_distance_error",
+                "orientation_error_deg", "predicted_rate", "measured_rate", "converged", "wall_time_s", "ticks_per_s"):
+        assert key in s, key
+    assert s["backend"] == "reference"
+    assert s["ids"] == [1, 2, 3, 4]
+    assert s["ticks"] == 6000
+    assert s["converged"] is True
+    assert s["max_distance_error"] < 1e-9
+    with np.load(tmp_path / "trajectory.npz") as npz:
+        assert npz["t"].shape == (6001,)
+        assert npz["p"].shape == (6001, 4, 2)
+        assert list(npz["ids"]) == [1, 2, 3, 4]
+        assert np.allclose(npz["p"][-1], s["final_positions"], atol=0)
+        assert npz["t"][-1] == pytest.approx(60.0)
+    assert s["measured_rate"] == pytest.approx(s["predicted_rate_discrete"], rel=0.02)
+    assert not list(tmp_path.glob(".*"))  # no temporary files left behind
+
+
+def test_check_reports_well_posed(cli: Callable[..., tuple[int, str, str]]) -> None:
+    code, out, err = cli("check", str(RECT))
+    assert (code, err) == (0, "")
+    assert out.rstrip().endswith("result          well posed")
+    assert "rigid" in out and "reflection" in out
+    code, out, _ = cli("check", str(RECT), "--json")
+    report = json.loads(out)
+    assert report["generically_rigid"] and report["infinitesimally_rigid"]
+    assert report["minimal_orientation"] is True
