@@ -18,7 +18,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from formations import strip_spec  # noqa: E402
+from formations import strip_spec
 
 
 def main() -> int:

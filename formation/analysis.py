@@ -62,7 +62,7 @@ class Analysis:
 
     @property
     def oriented(self) -> bool:
-        return self.model.orient_edges.shape[0] > 0
+        return bool(self.model.orient_edges.shape[0] > 0)
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready summary (used by ``formation check --json`` and ``summary.json``)."""

@@ -10,8 +10,8 @@ from typing import Any
 
 import numpy as np
 
-from formation.errors import SpecError, UsageError
 from formation.analysis import Analysis, analyse, format_report
+from formation.errors import SpecError, UsageError
 from formation.metrics import summarise
 from formation.outputs import prepare_out_dir, write_summary, write_trajectory
 from formation.spec import FormationSpec, load_spec
@@ -96,7 +96,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 def record_reference(args: argparse.Namespace, spec: FormationSpec, analysis: Analysis, traj: Any, out: Path) -> None:
     """Write DIR/recording.rrd when the recording adapter is installed (issue: Rerun logging)."""
     try:
-        from recording.reference import record_trajectory  # type: ignore[import-not-found]
+        from recording.reference import record_trajectory
     except ModuleNotFoundError:
         return
     record_trajectory(spec, analysis, traj, out)
@@ -105,12 +105,14 @@ def record_reference(args: argparse.Namespace, spec: FormationSpec, analysis: An
 def print_summary(summary: dict[str, Any], out: Path) -> None:
     rows = [
         ("backend", summary["backend"]),
-        ("ticks", f"{summary['ticks']}  ({summary['ticks_per_s']:.0f} ticks/s)" if summary["ticks_per_s"] else summary["ticks"]),
+        ("ticks", f"{summary['ticks']}  ({summary['ticks_per_s'] or 0:.0f} ticks/s)"),
         ("converged", summary["converged"]),
         ("max distance error", f"{summary['max_distance_error']:.3e} m"),
         ("orientation error", ", ".join(f"{x:.3e} deg" for x in summary["orientation_error_deg"]) or "-"),
-        ("centroid", f"{np.round(summary['centroid_initial'], 9).tolist()} -> {np.round(summary['centroid_final'], 9).tolist()}"),
-        ("rate predicted", f"{summary['predicted_rate_discrete']:.6g} 1/s (continuous {summary['predicted_rate']:.6g})"),
+        ("centroid", f"{np.round(summary['centroid_initial'], 9).tolist()} -> "
+                     f"{np.round(summary['centroid_final'], 9).tolist()}"),
+        ("rate predicted", f"{summary['predicted_rate_discrete']:.6g} 1/s "
+                           f"(continuous {summary['predicted_rate']:.6g})"),
         ("rate measured", "-" if summary["measured_rate"] is None else f"{summary['measured_rate']:.6g} 1/s"),
         ("outputs", str(out)),
     ]

@@ -32,10 +32,7 @@ def orientation_errors_deg(model: FormationModel, positions: FloatArray) -> Floa
     z = edge_vectors(positions, model.orient_edges)
     v = np.broadcast_to(model.orient_vectors, z.shape)
     dot = np.sum(z * v, axis=-1)
-    if model.d == 2:
-        cross = v[..., 0] * z[..., 1] - v[..., 1] * z[..., 0]
-    else:
-        cross = np.linalg.norm(np.cross(v, z), axis=-1)
+    cross = (v[..., 0] * z[..., 1] - v[..., 1] * z[..., 0]) if model.d == 2 else np.linalg.norm(np.cross(v, z), axis=-1)
     out: FloatArray = np.rad2deg(np.arctan2(cross, dot))
     return out
 

@@ -141,12 +141,12 @@ def compile_model(spec: FormationSpec) -> FormationModel:
     slot_oriented = np.zeros((n, K), dtype=bool)
     for i, nb in enumerate(neighbours):
         for s, j in enumerate(sorted(nb)):  # index order == id order
-            d2, vec = nb[j]
+            d2, maybe_vec = nb[j]
             slot_index[i, s] = j
             slot_valid[i, s] = True
             slot_d2[i, s] = d2
-            if vec is not None:
-                slot_desired[i, s] = vec
+            if maybe_vec is not None:
+                slot_desired[i, s] = maybe_vec
                 slot_oriented[i, s] = True
     return FormationModel(
         spec=spec, ids=ids, positions0=positions0, edges=edges, distances=distances,

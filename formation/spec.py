@@ -321,7 +321,8 @@ def _parse_orientation(raw: Any, dimension: int, edges: tuple[EdgeSpec, ...]) ->
         pair = _pair(o.get("agents"), f"{path}.agents")
         key = frozenset(pair)
         if key not in lengths:
-            raise _fail(f"{path}.agents", f"{list(pair)} is not a shape edge; every orientation edge must also be in [[edges]]")
+            raise _fail(f"{path}.agents",
+                        f"{list(pair)} is not a shape edge; every orientation edge must also be in [[edges]]")
         if key in seen:
             raise _fail(f"{path}.agents", f"duplicate orientation edge {list(pair)}")
         seen.add(key)
@@ -331,7 +332,8 @@ def _parse_orientation(raw: Any, dimension: int, edges: tuple[EdgeSpec, ...]) ->
         norm = math.sqrt(sum(x * x for x in vector))
         d = lengths[key]
         if abs(norm - d) > 1e-9 * max(1.0, d):
-            raise _fail(f"{path}.vector", f"|vector| = {norm:.12g} but the edge distance is {d:.12g}; they must be equal")
+            raise _fail(f"{path}.vector",
+                        f"|vector| = {norm:.12g} but the edge distance is {d:.12g}; they must be equal")
         out.append(OrientationSpec(pair, vector))
     return tuple(out)
 
@@ -412,7 +414,8 @@ def parse_spec(doc: Mapping[str, Any], source: str | None = None) -> FormationSp
             raise _fail("dimension", f"expected 2 or 3, got {_show(dimension)}")
         agents = _parse_agents(doc.get("agents"), dimension)
         if len(agents) < dimension:
-            raise _fail("agents", f"{len(agents)} agents cannot form a rigid formation in {dimension}-D (need >= {dimension})")
+            raise _fail("agents",
+                        f"{len(agents)} agents cannot form a rigid formation in {dimension}-D (need >= {dimension})")
         edges = _parse_edges(doc.get("edges"), {a.id for a in agents})
         orientation = _parse_orientation(doc.get("orientation"), dimension, edges)
         spec = FormationSpec(

@@ -105,7 +105,7 @@ class Rates:
 
 def rates(F: FloatArray, trivial: int, dt: float, paper: FloatArray | None = None) -> Rates:
     """Rates from ``F`` with ``trivial`` expected zero eigenvalues (d or d(d+1)/2)."""
-    lam = np.linalg.eigvalsh(F)
+    lam: FloatArray = np.linalg.eigvalsh(F).astype(np.float64)
     scale = max(float(np.abs(lam).max()), 1.0)
     null_dim = int(np.sum(np.abs(lam) <= 1e-9 * scale))
     nontrivial = lam[trivial:]

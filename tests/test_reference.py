@@ -252,8 +252,10 @@ def test_check_reports_well_posed(cli: Callable[..., tuple[int, str, str]]) -> N
     code, out, err = cli("check", str(RECT))
     assert (code, err) == (0, "")
     assert out.rstrip().endswith("result          well posed")
-    assert "rigid" in out and "reflection" in out
+    assert "rigid" in out
+    assert "reflection" in out
     code, out, _ = cli("check", str(RECT), "--json")
     report = json.loads(out)
-    assert report["generically_rigid"] and report["infinitesimally_rigid"]
+    assert report["generically_rigid"]
+    assert report["infinitesimally_rigid"]
     assert report["minimal_orientation"] is True

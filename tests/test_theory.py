@@ -10,7 +10,7 @@ import pytest
 
 from formation.analysis import analyse
 from formation.control import control_command
-from formation.model import compile_model
+from formation.model import FormationModel, compile_model
 from formation.rigidity import (
     edge_vectors,
     infinitesimal_rank,
@@ -27,7 +27,7 @@ from tests.conftest import SPECS, spec_dict
 PAPER_SPECS = ["rectangle_2d", "rectangle_2d_shape_only", "tetrahedron_3d"]
 
 
-def law_world(model, positions: np.ndarray) -> np.ndarray:  # type: ignore[no-untyped-def]
+def law_world(model: FormationModel, positions: np.ndarray) -> np.ndarray:
     """The world-frame field of eq. (15) as the agents compute it (frames applied both ways)."""
     spec = model.spec
     idx, valid = model.slot_index, model.slot_valid
@@ -36,16 +36,18 @@ def law_world(model, positions: np.ndarray) -> np.ndarray:  # type: ignore[no-un
     z = np.where(valid[..., None], z, 0.0)
     u = control_command(z, model.slot_distance_sq, model.slot_desired, model.slot_oriented,
                         spec.control.shape_gain, spec.control.orientation_gain)
-    return np.einsum("nab,nb->na", model.frames, u)
+    out: np.ndarray = np.einsum("nab,nb->na", model.frames, u)
+    return out
 
 
-def numeric_jacobian(model, p: np.ndarray, h: float = 1e-6) -> np.ndarray:  # type: ignore[no-untyped-def]
+def numeric_jacobian(model: FormationModel, p: np.ndarray, h: float = 1e-6) -> np.ndarray:
     n, d = p.shape
     J = np.zeros((n * d, n * d))
     for c in range(n * d):
         dp = np.zeros(n * d)
         dp[c] = h
-        J[:, c] = (law_world(model, p + dp.reshape(n, d)) - law_world(model, p - dp.reshape(n, d))).reshape(-1) / (2 * h)
+        step = dp.reshape(n, d)
+        J[:, c] = (law_world(model, p + step) - law_world(model, p - step)).reshape(-1) / (2 * h)
     return J
 
 
@@ -57,7 +59,8 @@ def test_rigidity_matrix_is_half_the_jacobian_of_squared_distances() -> None:
 
     def r(x: np.ndarray) -> np.ndarray:
         z = edge_vectors(x.reshape(4, 2), edges)
-        return np.sum(z * z, axis=1)
+        out: np.ndarray = np.sum(z * z, axis=1)
+        return out
 
     J = np.array([(r(p.reshape(-1) + h * e) - r(p.reshape(-1) - h * e)) / (2 * h) for e in np.eye(8)]).T
     assert np.allclose(rigidity_matrix(p, edges), 0.5 * J, atol=1e-8)
