@@ -15,15 +15,26 @@ FloatArray = NDArray[np.float64]
 
 
 def local_to_world(frames: FloatArray, vectors: FloatArray) -> FloatArray:
-    """``R_i v_i`` for every agent: ``frames`` (n, d, d), ``vectors`` (n, d) -> (n, d)."""
-    out: FloatArray = np.sum(frames * vectors[:, None, :], axis=-1)
+    """``R_i v_i`` for every agent: ``frames`` (n, d, d), ``vectors`` (n, d) -> (n, d).
+
+    Written as ``sum_b v[:, b] R[:, :, b]`` with ``b`` in order, so the rounding is the same
+    whatever the batch shape (the agent and the reference agree to the last bit).
+    """
+    out: FloatArray = vectors[..., 0, None] * frames[..., :, 0]
+    for b in range(1, vectors.shape[-1]):
+        out = out + vectors[..., b, None] * frames[..., :, b]
     return out
 
 
 def world_to_local(frames: FloatArray, vectors: FloatArray) -> FloatArray:
-    """``Q_i v = R_i^T v`` for each agent and slot: ``frames`` (..., d, d), ``vectors`` (..., k, d)."""
-    q = np.swapaxes(frames, -1, -2)
-    out: FloatArray = np.sum(q[..., None, :, :] * vectors[..., :, None, :], axis=-1)
+    """``Q_i v = R_i^T v`` for each agent and slot: ``frames`` (..., d, d), ``vectors`` (..., k, d).
+
+    ``(R^T v)_a = sum_b R[b, a] v[b]``, accumulated over ``b`` in order (see :func:`local_to_world`).
+    """
+    rows = frames[..., None, :, :]  # (..., 1, d, d)
+    out: FloatArray = vectors[..., 0, None] * rows[..., 0, :]
+    for b in range(1, vectors.shape[-1]):
+        out = out + vectors[..., b, None] * rows[..., b, :]
     return out
 
 
