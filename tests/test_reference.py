@@ -94,6 +94,13 @@ def test_lemma2_frames_of_non_orientation_agents_do_not_matter() -> None:
     assert np.max(np.abs(run(random_b) - p0)) < 1e-12
 
 
+def test_lemma2_holds_with_delay_and_loss() -> None:
+    changes = {"delay": {"steps": 3}, "loss": {"probability": 0.3}, "run": {"duration": 10.0, "seed": 5}}
+    a = with_frames(spec_dict("rectangle_2d") | changes, {3: 0.0, 4: 0.0})
+    b = with_frames(spec_dict("rectangle_2d") | changes, {3: -120.0, 4: 33.0})
+    assert np.max(np.abs(run(a) - run(b))) < 1e-12
+
+
 def test_a_common_compass_error_rotates_the_whole_formation_by_that_angle() -> None:
     delta = 7.0
     doc = spec_dict("rectangle_2d")
