@@ -73,7 +73,8 @@ def run_cli(*args: str, cwd: Path = ROOT, timeout: float = 60) -> subprocess.Com
 
 def load_compose(text: str) -> dict[str, Any]:
     doc = yaml.safe_load(text)
-    assert isinstance(doc, dict) and set(doc) == {"services"}, doc.keys()
+    assert isinstance(doc, dict)
+    assert set(doc) == {"services"}, doc.keys()
     services = doc["services"]
     assert isinstance(services, dict)
     return services
@@ -110,12 +111,14 @@ def test_compose_file_has_a_router_a_coordinator_and_one_container_per_agent() -
 
     router = services["router"]
     assert router["command"] == ["router", "--listen", "tcp/0.0.0.0:7447"]
-    assert "depends_on" not in router and "ports" not in router  # nothing published on the host by default
+    assert "depends_on" not in router
+    assert "ports" not in router  # nothing published on the host by default
     run_ids = set()
     for name, svc in services.items():
         assert svc["image"] == "formation-emulator:latest"
         assert svc["build"] == {"context": "."}
-        assert svc["restart"] == "no" and svc["init"] is True
+        assert svc["restart"] == "no"
+        assert svc["init"] is True
         if name in ("router", "viewer"):
             continue
         assert svc["depends_on"] == ["router"]
@@ -129,12 +132,67 @@ def test_compose_file_has_a_router_a_coordinator_and_one_container_per_agent() -
         if name == "coordinator":
             assert cmd[0] == "coordinator"
         else:
-            assert cmd[:1] == ["agent"] and cmd[cmd.index("--id") + 1] == name.removeprefix("agent-")
+            assert cmd[0] == "agent"
+            assert cmd[cmd.index("--id") + 1] == name.removeprefix("agent-")
     assert run_ids == {"compose-rectangle-2d"}  # one fixed run id for the whole stack
     viewer = services["viewer"]
     assert viewer["profiles"] == ["viewer"]  # not started by a plain `docker compose up`
     assert viewer["entrypoint"] == ["rerun"]
     assert all(p.startswith("127.0.0.1:") for p in viewer["ports"])
+
+
+@pytest.mark.parametrize("viewer", [False, True])
+def test_every_service_command_is_accepted_by_the_real_cli(viewer: bool) -> None:
+    from formation.cli import build_parser
+
+    done = run_cli("compose", "specs/rectangle_2d.toml", *(["--viewer"] if viewer else []))
+    assert done.returncode == 0, done.stderr
+    services = load_compose(done.stdout)
+    parser = build_parser()
+    for name, svc in services.items():
+        if name == "viewer":
+            continue
+        args = parser.parse_args(svc["command"])  # argparse exits (SystemExit) on an unknown flag
+        assert args.command == svc["command"][0]
+        assert callable(args.handler)
+        if name != "router":
+            assert (getattr(args, "live_url", None) is not None) == viewer, name
+            assert args.run_id == "compose-rectangle-2d"
+
+
+@pytest.mark.slow
+def test_viewer_service_command_serves_the_web_viewer_and_the_grpc_proxy() -> None:
+    viewer = load_compose((ROOT / "docker-compose.yml").read_text())["viewer"]
+    taken: set[int] = set()
+    mapping = {}
+    for published in viewer["ports"]:
+        _, host_port, container_port = published.split(":")
+        assert host_port == container_port
+        mapping[container_port] = str(free_port(taken))
+    args = [mapping.get(a, "127.0.0.1" if a == "0.0.0.0" else a) for a in viewer["command"]]
+    rerun = Path(sys.executable).with_name(viewer["entrypoint"][0])
+    proc = subprocess.Popen([str(rerun), *args], stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL, start_new_session=True)
+    try:
+        deadline = time.monotonic() + 30
+        waiting = {int(p) for p in mapping.values()}
+        while waiting:
+            assert proc.poll() is None, f"rerun exited with {proc.returncode}"
+            assert time.monotonic() < deadline, f"ports {waiting} never accepted a connection"
+            for port in list(waiting):
+                with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+                    s.settimeout(0.2)
+                    if s.connect_ex(("127.0.0.1", port)) == 0:
+                        waiting.discard(port)
+            time.sleep(0.1)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGTERM)
+        try:
+            proc.wait(10)
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
 
 
 def twelve_agent_spec(path: Path) -> None:
@@ -192,9 +250,12 @@ def test_compose_out_file_paths_are_relative_to_the_file(tmp_path: Path) -> None
      r"^formation: error: --run-id: expected 1-64 characters from \[A-Za-z0-9_-\] .*, got 'a/b'$"),
     (["specs/rectangle_2d.toml", "--out", "no/such/dir/x.yml"],
      r"^formation: error: --out: directory no/such/dir does not exist$"),
-    (["specs/rectangle_2d.toml", "--out", "specs"], r"^formation: error: --out: specs is a directory, expected a file name$"),
-    (["specs/rectangle_2d.toml", "--image", "a b"], r"^formation: error: --image: expected an image name without spaces, got 'a b'$"),
-    (["specs/rectangle_2d.toml", "--mode", "fast"], r"^formation compose: error: argument --mode: invalid choice: 'fast'"),
+    (["specs/rectangle_2d.toml", "--out", "specs"],
+     r"^formation: error: --out: specs is a directory, expected a file name$"),
+    (["specs/rectangle_2d.toml", "--image", "a b"],
+     r"^formation: error: --image: expected an image name without spaces, got 'a b'$"),
+    (["specs/rectangle_2d.toml", "--mode", "fast"],
+     r"^formation compose: error: argument --mode: invalid choice: 'fast'"),
 ])
 def test_compose_usage_errors_are_one_line(args: list[str], message: str) -> None:
     done = run_cli("compose", *args)
@@ -204,16 +265,27 @@ def test_compose_usage_errors_are_one_line(args: list[str], message: str) -> Non
     assert re.match(message, done.stderr.strip()), done.stderr
 
 
+def test_compose_refuses_a_spec_path_docker_cannot_mount(tmp_path: Path) -> None:
+    odd = tmp_path / "a:b.toml"
+    shutil.copy(SPEC, odd)
+    done = run_cli("compose", odd.name, cwd=tmp_path)
+    assert done.returncode == 2
+    assert done.stdout == ""
+    assert done.stderr == "formation: error: SPEC: a path with ':' cannot be a Docker bind mount, got './a:b.toml'\n"
+
+
 def test_compose_refuses_an_ill_posed_spec(tmp_path: Path) -> None:
     bad = tmp_path / "flexible.toml"
     bad.write_text('name = "square without diagonal"\ndimension = 2\n'
                    + "".join(f"[[agents]]\nid = {i + 1}\nposition = [{x}, {y}]\n"
                              for i, (x, y) in enumerate([(0, 0), (1, 0), (1, 1), (0, 1)]))
-                   + "".join(f"[[edges]]\nagents = [{i}, {j}]\ndistance = 1.0\n" for i, j in [(1, 2), (2, 3), (3, 4), (4, 1)]))
+                   + "".join(f"[[edges]]\nagents = [{i}, {j}]\ndistance = 1.0\n"
+                             for i, j in [(1, 2), (2, 3), (3, 4), (4, 1)]))
     out = tmp_path / "stack.yml"
     done = run_cli("compose", str(bad), "--out", str(out))
     assert done.returncode == 2
-    assert done.stderr.startswith(f"formation: error: {bad}: ") and len(done.stderr.splitlines()) == 1, done.stderr
+    assert done.stderr.startswith(f"formation: error: {bad}: "), done.stderr
+    assert len(done.stderr.splitlines()) == 1, done.stderr
     assert not out.exists()
 
 
@@ -358,21 +430,33 @@ def test_compose_stack_as_processes_equals_formation_run(tmp_path: Path, contain
 
     code = compose_up(services, project, containers, taken, timeout_s=150)
     logs = {c.name: c.log.read_text(errors="replace")[-2000:] for c in containers}
-    assert code == 0, logs
+    exits = ", ".join(f"{c.name} {c.proc.returncode}{' (stopped)' if c.stopped_by_compose else ''}" for c in containers)
+    coordinator = next(c for c in containers if c.name == "coordinator")
+    assert not (coordinator.stopped_by_compose and code == -signal.SIGTERM), (
+        f"Compose's SIGTERM (sent when the first container left) killed the coordinator after the run: it must "
+        f"ignore stop signals once its outputs are written (under Docker this exits 143); exits: {exits}")
+    assert code == 0, (exits, logs)
     by_name = {c.name: c for c in containers}
     # the stack ended because the run ended: whoever left first (the coordinator, or an agent that saw
     # the end of the run) left on its own with 0; the router never leaves by itself
     first = [c for c in containers if not c.stopped_by_compose]
-    assert first and all(c.proc.returncode == 0 and c.name != "router" for c in first), logs
-    assert by_name["router"].stopped_by_compose and by_name["router"].proc.returncode == 0, logs["router"]
+    assert first, logs
+    assert all(c.proc.returncode == 0 for c in first), logs
+    assert all(c.name != "router" for c in first), logs
+    assert by_name["router"].stopped_by_compose
+    assert by_name["router"].proc.returncode == 0, logs["router"]
     for name, c in by_name.items():
         if name.startswith("agent-") and c.stopped_by_compose:  # stopped by Compose after its run ended
             assert c.proc.returncode in (0, 128 + signal.SIGTERM, -signal.SIGTERM), logs[name]
 
     out = project / "runs" / run_id
     stack = json.loads((out / "summary.json").read_text())
-    assert stack["completed"] is True and stack["status"] == "completed" and stack["ticks"] == 200
-    assert stack["mode"] == "lockstep" and stack["backend"] == "zenoh" and stack["run_id"] == run_id
+    assert stack["completed"] is True
+    assert stack["status"] == "completed"
+    assert stack["ticks"] == 200
+    assert stack["mode"] == "lockstep"
+    assert stack["backend"] == "zenoh"
+    assert stack["run_id"] == run_id
 
     ref_out = tmp_path / "formation-run"
     ref = subprocess.run([str(FORMATION), "run", str(spec), "--out", str(ref_out), "--mode", "lockstep",
@@ -385,7 +469,9 @@ def test_compose_stack_as_processes_equals_formation_run(tmp_path: Path, contain
 
     a = np.load(out / "trajectory.npz")
     b = np.load(ref_out / "trajectory.npz")
-    assert np.array_equal(a["t"], b["t"]) and np.array_equal(a["p"], b["p"]) and np.array_equal(a["ids"], b["ids"])
+    assert np.array_equal(a["t"], b["t"])
+    assert np.array_equal(a["p"], b["p"])  # bit for bit
+    assert np.array_equal(a["ids"], b["ids"])
 
     sim_out = tmp_path / "simulate"
     sim = run_cli("simulate", str(spec), "--out", str(sim_out), "--no-record", "--quiet")
@@ -393,4 +479,16 @@ def test_compose_stack_as_processes_equals_formation_run(tmp_path: Path, contain
     c = np.load(sim_out / "trajectory.npz")
     assert a["p"].shape == c["p"].shape == (201, 4, 2)
     assert float(np.max(np.abs(a["p"] - c["p"]))) <= 1e-9
+
+    # every container wrote its recording part into the shared volume; the documented merge works
+    parts = sorted(p.name for p in (out / "parts").glob("*.rrd"))
+    assert parts == ["agent-1.rrd", "agent-2.rrd", "agent-3.rrd", "agent-4.rrd", "world.rrd"]
+    rerun = str(Path(sys.executable).with_name("rerun"))
+    merged = out / "recording.rrd"
+    merge = subprocess.run([rerun, "rrd", "merge", *(str(out / "parts" / n) for n in parts), "-o", str(merged)],
+                           capture_output=True, text=True, timeout=120, stdin=subprocess.DEVNULL)
+    assert merge.returncode == 0, merge.stderr[-2000:]
+    verify = subprocess.run([rerun, "rrd", "verify", str(merged)], capture_output=True, text=True, timeout=120,
+                            stdin=subprocess.DEVNULL)
+    assert verify.returncode == 0, verify.stderr[-2000:]
     shutil.rmtree(project / "runs")

@@ -187,6 +187,8 @@ def test_dockerfile_install_step_in_a_clean_venv(tmp_path: Path) -> None:
         copied = copy_context(ROOT / src, workdir / dst, rules)
         assert "pyproject.toml" in copied
         assert "specs/rectangle_2d.toml" in copied
+        if (ROOT / "README.md").is_file():  # pyproject.toml's readme
+            assert "README.md" in copied
         assert not any(p.startswith(("tests/", ".git/")) or "__pycache__" in p for p in copied)
 
     env_dir = tmp_path / "venv"
@@ -198,6 +200,10 @@ def test_dockerfile_install_step_in_a_clean_venv(tmp_path: Path) -> None:
     env.update(df.env)
     env.update(PATH=f"{env_dir / 'bin'}{os.pathsep}/usr/bin:/bin", HOME=str(home), PIP_CACHE_DIR=pip_cache,
                XDG_CONFIG_HOME=str(home / ".config"), XDG_DATA_HOME=str(home / ".local" / "share"))
+    # keep this machine's pip settings (index mirrors) although HOME moved
+    user_pip_conf = Path.home() / ".config" / "pip" / "pip.conf"
+    if "PIP_CONFIG_FILE" not in env and user_pip_conf.is_file():
+        env["PIP_CONFIG_FILE"] = str(user_pip_conf)
     for command in df.runs:
         step = subprocess.run(["sh", "-c", command], cwd=workdir, env=env, capture_output=True, text=True,
                               timeout=540)
@@ -222,7 +228,8 @@ def test_dockerfile_install_step_in_a_clean_venv(tmp_path: Path) -> None:
 
     image_help = subprocess.run([exe, "--help"], cwd=workdir, env=env, capture_output=True, text=True, timeout=60)
     dev_help = subprocess.run([str(DEV_FORMATION), "--help"], cwd=ROOT, capture_output=True, text=True, timeout=60)
-    assert image_help.returncode == 0 and dev_help.returncode == 0
+    assert image_help.returncode == 0, image_help.stderr
+    assert dev_help.returncode == 0, dev_help.stderr
     assert subcommands(image_help.stdout) == subcommands(dev_help.stdout)
     assert {"check", "simulate", "compose"} <= set(subcommands(image_help.stdout))
 

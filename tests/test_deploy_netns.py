@@ -18,6 +18,7 @@ Skipped, with the reason, where network namespaces cannot be created (not root, 
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import shutil
@@ -62,10 +63,8 @@ def remove_testbed() -> None:
     """Delete every ``fmtest*`` namespace (killing what still runs in it) and host link."""
     for ns in our_namespaces():
         for pid in ip("netns", "pids", ns, check=False).stdout.split():
-            try:
+            with contextlib.suppress(ProcessLookupError):
                 os.kill(int(pid), signal.SIGKILL)
-            except ProcessLookupError:
-                pass
         ip("netns", "del", ns, check=False)
     for line in ip("-o", "link", "show", check=False).stdout.splitlines():
         name = line.split(":")[1].strip().split("@")[0] if ":" in line else ""
@@ -208,7 +207,23 @@ def distance_errors(spec_path: Path, p: np.ndarray) -> np.ndarray:
     row = {a["id"]: k for k, a in enumerate(sorted(doc["agents"], key=lambda a: a["id"]))}
     errs = [np.abs(np.linalg.norm(p[:, row[e["agents"][0]]] - p[:, row[e["agents"][1]]], axis=-1) - e["distance"])
             for e in doc["edges"]]
-    return np.max(np.array(errs), axis=0)
+    worst: np.ndarray = np.max(np.array(errs), axis=0)
+    return worst
+
+
+def longest_constant_velocity(p: np.ndarray, tol: float = 1e-12) -> tuple[int, int]:
+    """(first tick, length) of the longest run of ticks with an unchanged step ``p[k+1] - p[k]``, p (T, d).
+
+    The coordinator integrates the latest command it has: while no command of an agent arrives
+    the agent moves in a straight line at constant speed, which is what this detects.
+    """
+    same = np.linalg.norm(np.diff(p, n=2, axis=0), axis=-1) < tol  # (T-2,)
+    best, best_start, run = 0, 0, 0
+    for k, flag in enumerate(same):
+        run = run + 1 if flag else 0
+        if run > best:
+            best, best_start = run, k - run + 1
+    return best_start, best
 
 
 @pytest.mark.slow
@@ -229,7 +244,8 @@ def test_lockstep_across_namespaces_equals_the_reference(testbed: None, cluster:
 
     finish_run(cluster, coordinator, timeout_s=120)
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["completed"] is True and summary["ticks"] == 150
+    assert summary["completed"] is True
+    assert summary["ticks"] == 150
     assert {k: v["pid"] for k, v in summary["processes"].items()} == {
         role: p.proc.pid for role, p in by_role.items() if role != "router"}
 
@@ -254,7 +270,8 @@ def test_realtime_survives_a_link_outage_and_recovers(testbed: None, cluster: Cl
     checkpoint = out / "trajectory.npz"
     deadline = time.monotonic() + 60
     while not checkpoint.exists():  # written about 2 s after tick 0
-        assert coordinator.proc.poll() is None and time.monotonic() < deadline, cluster.tail()
+        assert coordinator.proc.poll() is None, cluster.tail()
+        assert time.monotonic() < deadline, cluster.tail()
         time.sleep(0.02)
     _, _, cut, _ = HOSTS[NS_B]
     ip("-n", NS_B, "link", "set", cut, "down")
@@ -266,8 +283,10 @@ def test_realtime_survives_a_link_outage_and_recovers(testbed: None, cluster: Cl
 
     finish_run(cluster, coordinator, timeout_s=90)
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["completed"] is True and summary["status"] == "completed", summary["error"]
-    assert summary["mode"] == "realtime" and summary["lost_agents"] == {}
+    assert summary["completed"] is True, summary["error"]
+    assert summary["status"] == "completed"
+    assert summary["mode"] == "realtime"
+    assert summary["lost_agents"] == {}
     agents = summary["agents"]
     missed = {i: agents[str(i)]["stale_readings"] + agents[str(i)]["lost_readings"] for i in (1, 2, 3, 4)}
     stale_commands = {i: agents[str(i)]["stale_commands"] for i in (1, 2, 3, 4)}
@@ -279,11 +298,19 @@ def test_realtime_survives_a_link_outage_and_recovers(testbed: None, cluster: Cl
     data = np.load(out / "trajectory.npz")
     t, err = data["t"], distance_errors(spec, data["p"])
     assert abs(t[-1] - duration) < 1e-9
+    dt = float(t[1] - t[0])
+    # no command of agents 3 and 4 reached the coordinator during the outage: they coasted in a
+    # straight line for at least half the outage, starting around the cut
+    coasting = {i: longest_constant_velocity(data["p"][:, i - 1]) for i in (3, 4)}
+    for start, length in coasting.values():
+        assert length * dt >= 0.5 * outage, coasting
+        assert t_cut - 0.5 <= start * dt <= t_cut + outage, (coasting, t_cut)
     after = t >= t_cut + outage
     peak = float(np.max(err[after]))
     final = float(err[-1])
     print(f"outage {outage:.2f} s at sim time {t_cut:.2f} s; missed readings {missed}; stale commands "
-          f"{stale_commands}; max |e| after the outage {peak:.3e} m, final {final:.3e} m")
+          f"{stale_commands}; coasting (first tick, ticks) {coasting}; max |e| after the outage {peak:.3e} m, "
+          f"final {final:.3e} m")
     assert final <= 5e-3, (final, peak, t_cut)
     assert final <= 0.5 * peak, (final, peak, t_cut)
     assert summary["max_distance_error"] == pytest.approx(final, rel=1e-9)

@@ -1,0 +1,256 @@
+"""docker-compose files for a formation spec: a Zenoh router, a coordinator and one container per agent.
+
+:func:`compose_text` turns a validated spec into the text of a compose file. The text is a pure
+function of its inputs (no clock, no environment, no dict-order surprises), so the checked-in
+``docker-compose.yml`` can be compared byte for byte with ``formation compose specs/rectangle_2d.toml``.
+
+The YAML is written by hand in a deliberately small subset: block mappings, one-line flow
+sequences, and every string scalar double-quoted with JSON escapes (a JSON string is a valid YAML
+double-quoted scalar), so no value can be misread as a number, a boolean or a comment.
+
+Layout of the generated stack (container paths):
+
+- ``router``: ``formation router --listen tcp/0.0.0.0:7447``; the other services reach it as
+  ``tcp/router:7447`` on the compose network. No port is published on the host by default.
+- ``coordinator``: ``formation coordinator /specs/<spec file> --out /runs/<run id> ...``; it
+  writes ``summary.json`` and ``trajectory.npz`` to the mounted ``./runs`` directory and its exit
+  ends the stack (``docker compose up --abort-on-container-exit --exit-code-from coordinator``).
+- ``agent-<id>``: ``formation agent /specs/<spec file> --id <id> ...``, one container per agent.
+- ``viewer`` (profile ``viewer``, not started by default): a Rerun web viewer and gRPC proxy.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path, PurePosixPath
+
+from formation.errors import UsageError
+from formation.spec import FormationSpec, Mode
+
+#: Image tag used by every service (built from the project's Dockerfile).
+DEFAULT_IMAGE = "formation-emulator:latest"
+#: Service name (and so host name on the compose network) of the Zenoh router.
+ROUTER_SERVICE = "router"
+#: Service name of the coordinator.
+COORDINATOR_SERVICE = "coordinator"
+#: TCP port the router listens on inside its container (Zenoh's default).
+ROUTER_PORT = 7447
+#: Container directory the host's ``./runs`` is mounted on.
+RUNS_MOUNT = "/runs"
+#: Host directory (relative to the compose file) mounted on :data:`RUNS_MOUNT`.
+RUNS_HOST_DIR = "./runs"
+#: Container directory the spec file is mounted in (read-only).
+SPEC_MOUNT = "/specs"
+#: Seconds the coordinator waits for every agent to come up (containers start slowly).
+WAIT_AGENTS_S = 120
+#: Service name of the optional Rerun viewer.
+VIEWER_SERVICE = "viewer"
+#: Ports of the optional Rerun viewer: gRPC proxy the SDK streams to, and the web viewer.
+VIEWER_GRPC_PORT = 9876
+VIEWER_WEB_PORT = 9090
+#: Where the coordinator and the agents stream to with ``formation compose --viewer``.
+VIEWER_URL = f"rerun+http://{VIEWER_SERVICE}:{VIEWER_GRPC_PORT}/proxy"
+
+_RUN_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_-]{0,63}$")
+
+
+def agent_service(agent_id: int) -> str:
+    """Service (container host) name of agent ``agent_id``, e.g. ``agent-3``."""
+    return f"agent-{agent_id}"
+
+
+def default_run_id(spec: FormationSpec) -> str:
+    """The fixed run id written into a spec's compose file: ``compose-<slug of spec.name>``."""
+    slug = re.sub(r"[^a-z0-9]+", "-", spec.name.lower()).strip("-")[:48].strip("-")
+    return f"compose-{slug or 'run'}"
+
+
+def check_run_id(run_id: str) -> str:
+    """Return ``run_id`` if it is usable as a Zenoh key chunk and a directory name, else raise UsageError."""
+    if not _RUN_ID.match(run_id):
+        raise UsageError(f"--run-id: expected 1-64 characters from [A-Za-z0-9_-] starting with a letter or digit, "
+                         f"got {run_id!r}")
+    return run_id
+
+
+@dataclass(frozen=True)
+class ComposeOptions:
+    """Everything besides the spec that the compose text depends on.
+
+    ``spec_path`` is the spec file as seen from the compose file's directory (a relative path
+    such as ``./specs/rectangle_2d.toml``, or an absolute one); ``build_context`` likewise for
+    the directory holding the Dockerfile. ``command`` is the command line shown in the header.
+    ``viewer``: the coordinator and the agents also stream their recording to the ``viewer``
+    service (which must then be started first).
+    """
+
+    spec_path: str
+    command: str
+    build_context: str = "."
+    image: str = DEFAULT_IMAGE
+    mode: Mode | None = None
+    run_id: str | None = None
+    viewer: bool = False
+
+
+def relative_to(path: Path, base: Path) -> str:
+    """``path`` as a POSIX string relative to directory ``base`` (``./x``, ``../x``); absolute if impossible."""
+    try:
+        rel = os.path.relpath(path.resolve(), base.resolve())
+    except ValueError:  # different drives (Windows)
+        return path.resolve().as_posix()
+    rel_posix = PurePosixPath(*Path(rel).parts).as_posix()
+    if rel_posix == ".":
+        return "."
+    return rel_posix if rel_posix.startswith("../") or rel_posix == ".." else f"./{rel_posix}"
+
+
+# --------------------------------------------------------------------------- YAML subset
+
+
+def _q(value: str) -> str:
+    """A double-quoted YAML scalar (JSON string syntax, ASCII only)."""
+    return json.dumps(value, ensure_ascii=True)
+
+
+def _flow(items: Sequence[str]) -> str:
+    """A one-line YAML flow sequence of quoted strings."""
+    return "[" + ", ".join(_q(x) for x in items) + "]"
+
+
+def _comment(text: str) -> str:
+    """Text made safe for a ``#`` comment line (no line breaks or control characters)."""
+    return "".join(ch if ch.isprintable() else " " for ch in text)
+
+
+# --------------------------------------------------------------------------- services
+
+
+def router_command() -> list[str]:
+    """Arguments (after the ``formation`` entrypoint) of the router service."""
+    return ["router", "--listen", f"tcp/0.0.0.0:{ROUTER_PORT}"]
+
+
+def coordinator_command(spec_file: str, run_id: str, mode: Mode | None, viewer: bool = False) -> list[str]:
+    """Arguments of the coordinator service; ``spec_file`` is the container path of the spec."""
+    args = ["coordinator", spec_file, "--out", f"{RUNS_MOUNT}/{run_id}",
+            "--connect", f"tcp/{ROUTER_SERVICE}:{ROUTER_PORT}", "--run-id", run_id,
+            "--wait-agents", str(WAIT_AGENTS_S)]
+    if mode is not None:
+        args += ["--mode", mode]
+    if viewer:
+        args += ["--live-url", VIEWER_URL]
+    return args
+
+
+def agent_command(spec_file: str, run_id: str, agent_id: int, viewer: bool = False) -> list[str]:
+    """Arguments of the service of agent ``agent_id``."""
+    args = ["agent", spec_file, "--id", str(agent_id),
+            "--connect", f"tcp/{ROUTER_SERVICE}:{ROUTER_PORT}", "--run-id", run_id,
+            "--out", f"{RUNS_MOUNT}/{run_id}", "--wait-coordinator", str(WAIT_AGENTS_S)]
+    if viewer:
+        args += ["--live-url", VIEWER_URL]
+    return args
+
+
+def viewer_command() -> list[str]:
+    """Arguments of ``rerun`` in the viewer service: web viewer plus the gRPC proxy SDKs stream to."""
+    return ["--serve-web", "--bind", "0.0.0.0", "--port", str(VIEWER_GRPC_PORT),
+            "--web-viewer-port", str(VIEWER_WEB_PORT)]
+
+
+def compose_text(spec: FormationSpec, options: ComposeOptions) -> str:
+    """The compose file for ``spec`` (YAML text ending in a newline); deterministic."""
+    run_id = check_run_id(options.run_id if options.run_id is not None else default_run_id(spec))
+    if ":" in options.spec_path:
+        raise UsageError(f"SPEC: a path with ':' cannot be a Docker bind mount, got {options.spec_path!r}")
+    spec_name = PurePosixPath(options.spec_path).name
+    spec_file = f"{SPEC_MOUNT}/{spec_name}"
+    spec_volume = f"{options.spec_path}:{spec_file}:ro"
+    runs_volume = f"{RUNS_HOST_DIR}:{RUNS_MOUNT}"
+    n = len(spec.ids)
+    mode_note = f"mode {options.mode} (from --mode)" if options.mode else f"mode {spec.run.mode} (from the spec)"
+
+    web_url = f"http://localhost:{VIEWER_WEB_PORT}/?url=rerun%2Bhttp%3A%2F%2Flocalhost%3A{VIEWER_GRPC_PORT}%2Fproxy"
+    if options.viewer:
+        viewer_notes = [
+            "# The coordinator and the agents stream live to the viewer service (--viewer): start it",
+            "# first, open the URL below, then run the stack as above:",
+            f"#   docker compose --profile {VIEWER_SERVICE} up -d {VIEWER_SERVICE}",
+            f"#   {web_url}",
+        ]
+    else:
+        viewer_notes = [
+            f"# Optional live Rerun viewer (profile \"{VIEWER_SERVICE}\"): regenerate with --viewer so that the",
+            "# coordinator and the agents stream to it, start it first, then run the stack as above:",
+            f"#   docker compose --profile {VIEWER_SERVICE} up -d {VIEWER_SERVICE}",
+            f"#   {web_url}",
+        ]
+    lines: list[str] = [
+        f"# Generated by `{_comment(options.command)}`: do not edit, regenerate.",
+        "# (A test keeps the checked-in docker-compose.yml identical to that command's output.)",
+        "#",
+        f"# Spec {_comment(json.dumps(spec.name))}: {n} agent{'s' if n != 1 else ''}, {mode_note}, run id {run_id}.",
+        "# One Zenoh router, one coordinator (world truth, integration, outputs) and one container per",
+        "# agent, all from the image the Dockerfile builds. Outputs go to ./runs/" + run_id + "/:",
+        "# summary.json, trajectory.npz and the Rerun recording parts (see docs/deployment.md).",
+        "#",
+        "# Run it; the run's end (the coordinator's exit code: 0 when it completes) stops the whole stack:",
+        "#   docker compose up --build --abort-on-container-exit --exit-code-from coordinator",
+        "#   docker compose down",
+        "#",
+        *viewer_notes,
+        "#",
+        "# Agents on other machines: publish the router's port (see the router service) and start",
+        f"#   formation agent SPEC --id N --connect tcp/<this host>:{ROUTER_PORT} --run-id {run_id}",
+        "",
+        "services:",
+    ]
+
+    def service(name: str, command: list[str], *, depends: bool, volumes: list[str],
+                extra: Sequence[str] = ()) -> None:
+        lines.append(f"  {name}:")
+        lines.append(f"    image: {_q(options.image)}")
+        lines.append("    build:")
+        lines.append(f"      context: {_q(options.build_context)}")
+        lines.append("    init: true")
+        lines.append(f"    command: {_flow(command)}")
+        lines.append("    environment:")
+        lines.append(f"      PYTHONUNBUFFERED: {_q('1')}")
+        if volumes:
+            lines.append(f"    volumes: {_flow(volumes)}")
+        if depends:
+            lines.append(f"    depends_on: {_flow([ROUTER_SERVICE])}")
+        lines.append(f"    restart: {_q('no')}")
+        lines.extend(extra)
+        lines.append("")
+
+    service(ROUTER_SERVICE, router_command(), depends=False, volumes=[], extra=[
+        "    # To let agents on other machines join, publish the router port (firewall: allow TCP 7447):",
+        f"    # ports: [{_q(f'{ROUTER_PORT}:{ROUTER_PORT}')}]",
+    ])
+    service(COORDINATOR_SERVICE, coordinator_command(spec_file, run_id, options.mode, options.viewer), depends=True,
+            volumes=[spec_volume, runs_volume])
+    for agent_id in spec.ids:
+        service(agent_service(agent_id), agent_command(spec_file, run_id, agent_id, options.viewer), depends=True,
+                volumes=[spec_volume, runs_volume])
+
+    lines += [
+        f"  # Live Rerun viewer, only with `--profile {VIEWER_SERVICE}`: a web viewer and the gRPC proxy the",
+        "  # coordinator and the agents stream to (when generated with --viewer). Bound to localhost.",
+        f"  {VIEWER_SERVICE}:",
+        f"    profiles: {_flow([VIEWER_SERVICE])}",
+        f"    image: {_q(options.image)}",
+        "    build:",
+        f"      context: {_q(options.build_context)}",
+        "    init: true",
+        f"    entrypoint: {_flow(['rerun'])}",
+        f"    command: {_flow(viewer_command())}",
+        f"    ports: {_flow([f'127.0.0.1:{port}:{port}' for port in (VIEWER_WEB_PORT, VIEWER_GRPC_PORT)])}",
+        f"    restart: {_q('no')}",
+    ]
+    return "\n".join(lines) + "\n"
