@@ -10,9 +10,15 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import signal
 import sys
 from collections.abc import Sequence
+
+# Every array here is small (at most a few thousand entries per operation) and a run is many
+# processes on few cores: BLAS threads only add contention (measured up to 100x slower eigen-
+# decompositions on a loaded 2-core machine). Must be set before numpy is first imported.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 from formation.errors import FormationError
 

@@ -193,31 +193,47 @@ def critical_delay(loop: DelayedLoop, dt: float, max_delay: int) -> int | None:
     return None
 
 
+def flip_scales(loop: DelayedLoop, dt: float) -> tuple[float, float]:
+    """Gain factors at which a period-2 mode (eigenvalue -1) becomes marginal: (even, odd delays).
+
+    At ``l = -1`` the characteristic equation ``l^tau (l I - I + dt A) + dt B = 0`` reads
+    ``dt (A + B) = 2 I`` for even ``tau`` and ``dt (A - B) = 2 I`` for odd ``tau``, so the factors
+    are ``2 / (dt lambda_max(F))`` (the undelayed bound, ``dt_max / dt``) and
+    ``2 / (dt lambda_max(A - B))``. Other crossings (complex eigenvalues) can come first.
+    """
+    even = 2.0 / (dt * float(np.linalg.eigvalsh(loop.A + loop.B).max()))
+    odd = 2.0 / (dt * float(np.linalg.eigvalsh(loop.A - loop.B).max()))
+    return even, odd
+
+
 def critical_scale(loop: DelayedLoop, dt: float, delay: int, rel_tol: float = 1e-7) -> float:
     """The gain factor ``s`` at which the loop with gains ``s * k`` is marginal (``rho = 1``).
 
     Equivalently the loop is marginal at period ``s * dt`` (only ``dt * gain`` enters ``C``).
-    Brackets from ``s = 1`` by doubling or halving, then bisects to ``rel_tol``; returns the
-    boundary of the stable interval that contains small gains.
+    The search brackets the boundary around the period-2 bounds of :func:`flip_scales` (or, if
+    that bracket does not hold, by doubling or halving from ``s = 1``) and bisects to ``rel_tol``;
+    it returns the boundary of the stable interval found below the unstable end.
     """
     def unstable(s: float) -> bool:
         return spectral_radius(loop, s * dt, delay) >= 1.0
 
-    lo, hi = 1.0, 1.0
-    if unstable(1.0):
-        while unstable(lo):
-            lo /= 2.0
-            if lo < 1e-9:
-                raise ValueError("the delayed loop is unstable even at vanishing gain")
-        hi = 2.0 * lo
-    else:
-        while not unstable(hi):
-            hi *= 2.0
-            if hi > 1e9:
-                return math.inf
-        lo = hi / 2.0
-    # shrink [lo, hi] keeping the first crossing above lo: lo stable, hi unstable
-    while hi - lo > rel_tol * hi:
+    even, odd = flip_scales(loop, dt)
+    lo, hi = 0.98 * min(even, odd), 1.001 * max(even, odd)
+    if unstable(lo) or not unstable(hi):
+        lo = hi = 1.0
+        if unstable(1.0):
+            while unstable(lo):
+                lo /= 2.0
+                if lo < 1e-9:
+                    raise ValueError("the delayed loop is unstable even at vanishing gain")
+            hi = 2.0 * lo
+        else:
+            while not unstable(hi):
+                hi *= 2.0
+                if hi > 1e9:
+                    return math.inf
+            lo = hi / 2.0
+    while hi - lo > rel_tol * hi:  # lo stable, hi unstable
         mid = 0.5 * (lo + hi)
         if unstable(mid):
             hi = mid

@@ -1,0 +1,187 @@
+"""Sweep axes, the cartesian grid of sweep points, and turning a point into a run's spec.
+
+A *point* fixes every axis: measurement noise (m), delay (ticks), loss probability, compass error
+(degrees) and its pattern, a gain scale and the control period (s). An axis not given on the
+command line keeps the spec's value (gain scale 1, no compass error). A point applied to the
+frozen spec gives a new validated spec (:meth:`FormationSpec.with_overrides`); the compass error
+rebuilds the orientation agents with :func:`dataclasses.replace`.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, replace
+
+from formation.errors import SpecError, UsageError
+from formation.spec import (
+    MAX_DELAY_STEPS,
+    MAX_TICKS,
+    ControlSpec,
+    DelaySpec,
+    FormationSpec,
+    LossSpec,
+    NoiseSpec,
+    validate_spec,
+)
+
+#: Compass-error patterns: ``alternating`` rotates the orientation agents by +d, -d, +d, ... in
+#: ascending id order; ``uniform`` rotates every one by +d.
+PATTERNS = ("alternating", "uniform")
+#: The pattern recorded for points without compass error (both patterns are the same run).
+NO_PATTERN = "none"
+
+
+@dataclass(frozen=True, order=True)
+class Point:
+    """One point of the grid (every axis fixed). Sorting follows the field order."""
+
+    noise: float  # position_sigma, m
+    delay: int  # ticks
+    loss: float  # probability
+    misalign_deg: float  # compass error of the orientation agents, degrees
+    misalign_pattern: str  # "alternating" | "uniform" | "none" (no compass error)
+    gain: float  # factor applied to both gains
+    dt: float  # control period, s
+
+
+@dataclass(frozen=True)
+class Axes:
+    """The values of every axis (each non-empty, no duplicates, in the order given)."""
+
+    noise: tuple[float, ...]
+    delay: tuple[int, ...]
+    loss: tuple[float, ...]
+    misalign_deg: tuple[float, ...]
+    misalign_pattern: tuple[str, ...]
+    gain: tuple[float, ...]
+    dt: tuple[float, ...]
+
+    def points(self) -> list[Point]:
+        """The cartesian product, canonical (no compass error -> pattern ``none``), sorted, unique."""
+        out: set[Point] = set()
+        for noise, delay, loss, deg, pattern, gain, dt in itertools.product(
+            self.noise, self.delay, self.loss, self.misalign_deg, self.misalign_pattern, self.gain, self.dt,
+        ):
+            out.add(Point(noise, delay, loss, deg, pattern if deg != 0.0 else NO_PATTERN, gain, dt))
+        return sorted(out)
+
+
+def _split(text: str, flag: str, what: str) -> list[str]:
+    items = [s.strip() for s in text.split(",")]
+    if not text.strip() or any(not s for s in items):
+        raise UsageError(f"{flag}: expected a comma-separated list of {what}, got {text!r}")
+    return items
+
+
+def parse_floats(text: str, flag: str, check: Callable[[float], bool], what: str) -> tuple[float, ...]:
+    """Parse ``"0,0.01,0.1"``; every value must be finite and pass ``check`` (``what`` says how)."""
+    out: list[float] = []
+    for item in _split(text, flag, what):
+        try:
+            x = float(item)
+        except ValueError:
+            raise UsageError(f"{flag}: expected a comma-separated list of {what}, got {item!r}") from None
+        if not math.isfinite(x) or not check(x):
+            raise UsageError(f"{flag}: expected {what}, got {item}")
+        out.append(x + 0.0)  # -0.0 -> 0.0
+    return tuple(dict.fromkeys(out))
+
+
+def parse_ints(text: str, flag: str, low: int, high: int, what: str) -> tuple[int, ...]:
+    """Parse ``"0,2,5"``; every value an integer in ``[low, high]``."""
+    out: list[int] = []
+    for item in _split(text, flag, what):
+        try:
+            k = int(item)
+        except ValueError:
+            raise UsageError(f"{flag}: expected a comma-separated list of {what}, got {item!r}") from None
+        if not low <= k <= high:
+            raise UsageError(f"{flag}: expected {what}, got {k}")
+        out.append(k)
+    return tuple(dict.fromkeys(out))
+
+
+def parse_patterns(text: str, flag: str = "--misalign-pattern") -> tuple[str, ...]:
+    """Parse ``"alternating,uniform"``."""
+    what = f"patterns ({', '.join(PATTERNS)})"
+    items = _split(text, flag, what)
+    for item in items:
+        if item not in PATTERNS:
+            raise UsageError(f"{flag}: expected one of {', '.join(PATTERNS)}, got {item!r}")
+    return tuple(dict.fromkeys(items))
+
+
+def parse_axes(
+    spec: FormationSpec, *, noise: str | None, delay: str | None, loss: str | None,
+    misalign_deg: str | None, misalign_pattern: str | None, gain: str | None, dt: str | None,
+) -> Axes:
+    """The axes from the command-line strings; an axis not given keeps the spec's value."""
+    axes = Axes(
+        noise=parse_floats(noise, "--noise", lambda x: x >= 0.0, "noise std-devs >= 0 (m)")
+        if noise is not None else (spec.noise.position_sigma,),
+        delay=parse_ints(delay, "--delay", 0, MAX_DELAY_STEPS, f"delays in ticks, integers in [0, {MAX_DELAY_STEPS}]")
+        if delay is not None else (spec.delay.steps,),
+        loss=parse_floats(loss, "--loss", lambda x: 0.0 <= x <= 1.0, "loss probabilities in [0, 1]")
+        if loss is not None else (spec.loss.probability,),
+        misalign_deg=parse_floats(misalign_deg, "--misalign-deg", lambda x: abs(x) < 360.0,
+                                  "compass errors in degrees, |x| < 360")
+        if misalign_deg is not None else (0.0,),
+        misalign_pattern=parse_patterns(misalign_pattern) if misalign_pattern is not None else ("alternating",),
+        gain=parse_floats(gain, "--gain", lambda x: x > 0.0, "gain factors > 0") if gain is not None else (1.0,),
+        dt=parse_floats(dt, "--dt", lambda x: x > 0.0, "control periods > 0 (s)") if dt is not None else (spec.run.dt,),
+    )
+    if any(d != 0.0 for d in axes.misalign_deg) and not spec.orientation_agent_ids:
+        raise UsageError(f"--misalign-deg: spec {spec.name!r} has no orientation agents (shape-only control), "
+                         "so a compass error changes nothing")
+    return axes
+
+
+def misalign(spec: FormationSpec, degrees: float, pattern: str) -> FormationSpec:
+    """Rotate the orientation agents' frames by the compass error ``degrees`` (allow_misaligned).
+
+    ``alternating``: +, -, +, ... in ascending id order; ``uniform``: all +. 2-D adds to
+    ``frame_deg``; 3-D to the yaw of ``frame_rpy_deg`` (a rotation about the world z axis of the
+    frame, since ``R = Rz(yaw) Ry(pitch) Rx(roll)``). Other agents are unchanged.
+    """
+    if degrees == 0.0:
+        return spec
+    if pattern not in PATTERNS:
+        raise ValueError(f"unknown compass-error pattern {pattern!r}")
+    oriented = sorted(spec.orientation_agent_ids)
+    signs = {agent_id: 1.0 if pattern == "uniform" or k % 2 == 0 else -1.0 for k, agent_id in enumerate(oriented)}
+    agents = []
+    for a in spec.agents:
+        if a.id in signs:
+            delta = signs[a.id] * degrees
+            if spec.dimension == 2:
+                a = replace(a, frame_deg=(a.frame_deg or 0.0) + delta, allow_misaligned=True)
+            else:
+                roll, pitch, yaw = a.frame_rpy_deg or (0.0, 0.0, 0.0)
+                a = replace(a, frame_rpy_deg=(roll, pitch, yaw + delta), allow_misaligned=True)
+        agents.append(a)
+    return validate_spec(replace(spec, agents=tuple(agents)))
+
+
+def apply_point(spec: FormationSpec, point: Point, seed: int, duration: float | None) -> FormationSpec:
+    """The spec of one run: ``point`` applied to ``spec``, run seed ``seed``, optional ``duration`` (s).
+
+    Raises :class:`UsageError` naming the axis when the combination is not a valid run.
+    """
+    run = replace(spec.run, dt=point.dt, seed=seed, duration=spec.run.duration if duration is None else duration)
+    if run.ticks < 1:
+        raise UsageError(f"--dt: dt = {point.dt:g} s is longer than the run ({run.duration:g} s)")
+    if run.ticks > MAX_TICKS:
+        raise UsageError(f"--dt: dt = {point.dt:g} s gives {run.ticks} ticks, more than the limit of {MAX_TICKS}")
+    c = spec.control
+    control = ControlSpec(shape_gain=point.gain * c.shape_gain, orientation_gain=point.gain * c.orientation_gain,
+                          max_speed=c.max_speed)
+    try:
+        varied = spec.with_overrides(
+            noise=NoiseSpec(point.noise), delay=DelaySpec(point.delay), loss=LossSpec(point.loss),
+            control=control, run=run,
+        )
+        return misalign(varied, point.misalign_deg, point.misalign_pattern)
+    except SpecError as err:  # pragma: no cover - the axes are validated above
+        raise UsageError(f"sweep point {point}: {err}") from None

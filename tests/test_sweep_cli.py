@@ -1,0 +1,226 @@
+"""``formation sweep`` end to end: bad input, determinism, resume, Ctrl-C, the report, the Zenoh backend."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from formation.cli import main
+
+ROOT = Path(__file__).resolve().parent.parent
+RECTANGLE = str(ROOT / "specs" / "rectangle_2d.toml")
+ENV = {**os.environ, "OPENBLAS_NUM_THREADS": "1"}
+PNG = b"\x89PNG\r\n\x1a\n"
+
+
+def sweep(*args: str, timeout: float = 120.0) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", "formation", "sweep", RECTANGLE, *args], capture_output=True,
+                          text=True, timeout=timeout, env=ENV, cwd=ROOT)
+
+
+def children_of(pid: int) -> set[int]:
+    """Pids whose parent is ``pid`` (from /proc)."""
+    out = set()
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid:
+            out.add(int(stat.parent.name))
+    return out
+
+
+def alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"
+
+
+def mentioning(text: str) -> list[int]:
+    """Pids of live processes whose command line contains ``text``."""
+    out = []
+    for cmdline in Path("/proc").glob("[0-9]*/cmdline"):
+        try:
+            if text in cmdline.read_bytes().decode(errors="replace") and alive(int(cmdline.parent.name)):
+                out.append(int(cmdline.parent.name))
+        except OSError:
+            continue
+    return out
+
+
+@pytest.mark.parametrize(("args", "message"), [
+    (["--noise=-1"], "--noise: expected noise std-devs >= 0 (m), got -1"),
+    (["--seeds", "0"], "--seeds: expected an integer >= 1, got 0"),
+    (["--jobs", "0"], "--jobs: expected an integer >= 1, got 0"),
+    (["--duration", "10", "--dt", "0.01,20"], "--dt: dt = 20 s is longer than the run (10 s)"),
+    (["--port-base", "47400"], "--port-base: only for --backend zenoh"),
+    (["--misalign-pattern", "zigzag"], "--misalign-pattern: expected one of alternating, uniform, got 'zigzag'"),
+])
+def test_bad_input_is_one_line_exit_2_and_writes_nothing(tmp_path: Path, capsys: pytest.CaptureFixture[str],
+                                                         args: list[str], message: str) -> None:
+    out = tmp_path / "sweep"
+    assert main(["sweep", RECTANGLE, "--out", str(out), *args]) == 2
+    captured = capsys.readouterr()
+    assert captured.err == f"formation: error: {message}\n"
+    assert captured.out == ""
+    assert not out.exists()
+
+
+def test_a_missing_spec_is_a_spec_error(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["sweep", str(tmp_path / "nope.toml"), "--out", str(tmp_path / "o")]) == 2
+    assert capsys.readouterr().err == f"formation: error: {tmp_path / 'nope.toml'}: no such file\n"
+
+
+GRID = ["--noise", "0,0.02", "--loss", "0,0.2", "--delay", "0,3", "--seeds", "2", "--duration", "3", "--no-report"]
+
+
+def test_same_command_gives_the_same_results_file_and_resumes(tmp_path: Path) -> None:
+    a, b = tmp_path / "a", tmp_path / "b"
+    first = sweep(*GRID, "--out", str(a), "--jobs", "2")
+    assert first.returncode == 0, first.stderr
+    assert "16 runs (0 already done, 16 run now)" in first.stdout
+    second = sweep(*GRID, "--out", str(b), "--jobs", "1")
+    assert second.returncode == 0, second.stderr
+    reference = (a / "results.csv").read_bytes()
+    assert (b / "results.csv").read_bytes() == reference  # parallel or not, byte for byte
+    lines = reference.decode().splitlines()
+    assert len(lines) == 17
+    assert len({ln.split(",")[2:11].__repr__() for ln in lines[1:]}) == 16
+    timings = (a / "timings.csv").read_text().splitlines()
+    assert len(timings) == 17
+    assert timings[0].endswith(",wall_time_s")
+    # an interrupted sweep: five complete rows and a torn one; the re-run does only what is missing
+    (a / "results.csv").write_text("\n".join(lines[:6]) + "\n" + lines[6][:25])
+    again = sweep(*GRID, "--out", str(a), "--jobs", "2")
+    assert again.returncode == 0, again.stderr
+    assert "16 runs (5 already done, 11 run now)" in again.stdout
+    assert (a / "results.csv").read_bytes() == reference
+    done = sweep(*GRID, "--out", str(a))
+    assert "16 runs (16 already done, 0 run now)" in done.stdout
+    assert (a / "results.csv").read_bytes() == reference
+
+
+def test_ctrl_c_keeps_finished_runs_and_leaves_no_process(tmp_path: Path) -> None:
+    out = tmp_path / "s"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "formation", "sweep", RECTANGLE, "--noise", "0,0.01,0.02,0.05", "--delay", "0,2,5",
+         "--seeds", "10", "--duration", "30", "--jobs", "2", "--out", str(out), "--no-report"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV, cwd=ROOT, start_new_session=True)
+    try:
+        results = out / "results.csv"
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:
+            if results.exists() and results.read_text().count("\n") >= 4:
+                break
+            time.sleep(0.1)
+        else:
+            pytest.fail("no run finished within 60 s")
+        workers = children_of(proc.pid)
+        assert workers  # the pool (and its resource tracker) is running
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 130
+    assert err.strip().splitlines()[-1] == "formation: interrupted"
+    lines = results.read_text().splitlines()
+    assert 4 <= len(lines) < 121
+    rows = [ln.split(",") for ln in lines[1:]]
+    assert all(len(r) == len(lines[0].split(",")) for r in rows)
+    keys = [(float(r[2]), int(r[3]), int(r[10])) for r in rows]
+    assert keys == sorted(keys)  # rewritten sorted on the way out
+    deadline = time.monotonic() + 10
+    while any(alive(p) for p in workers) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert not [p for p in workers if alive(p)]
+
+
+def test_report_for_the_rectangle_agrees_with_the_theory(tmp_path: Path) -> None:
+    out = str(tmp_path / "r")
+    for args in (["--noise", "0,0.005,0.01", "--delay", "0,1", "--seeds", "2", "--duration", "20", "--no-report"],
+                 ["--delay", "0,1", "--gain", "1,1.6", "--duration", "20", "--no-report"],
+                 ["--misalign-deg", "0,5", "--misalign-pattern", "alternating,uniform"]):
+        done = sweep(*args, "--out", out)
+        assert done.returncode == 0, done.stderr
+    report = (tmp_path / "r" / "report.md").read_text()
+    for figure in ("noise.png", "stability_map.png", "rate_vs_delay.png", "compass.png"):
+        assert f"]({figure})" in report
+        assert (tmp_path / "r" / figure).read_bytes().startswith(PNG)
+    assert "**no critical delay**" in report
+    assert "Boundary agreement: all delays agree; 4 of 4 points classified as predicted." in report
+    assert "Compass agreement: all points agree." in report
+    # the noise table: fitted slope within 15 % of the theory at both delays (2 seeds, 16 s each)
+    rows = [ln for ln in report.splitlines() if ln.startswith("| 0 | 2 |") or ln.startswith("| 1 | 2 |")]
+    assert len(rows) == 2
+    assert all(0.85 < float(r.split("|")[5]) < 1.15 for r in rows)
+
+
+def _zenoh_ok() -> bool:
+    """Whether ``formation run`` is registered (the coordinator adapter is installed)."""
+    import importlib.util
+
+    return importlib.util.find_spec("coordinator.commands") is not None
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not _zenoh_ok(), reason="`formation run` (coordinator.commands) is not installed")
+def test_zenoh_backend_gives_the_reference_rows(tmp_path: Path) -> None:
+    out = tmp_path / "z"
+    grid = ["--noise", "0,0.01", "--delay", "0,2", "--duration", "0.5", "--out", str(out)]
+    z = sweep(*grid, "--backend", "zenoh", "--jobs", "2", "--port-base", "47420", "--no-report", timeout=240)
+    assert z.returncode == 0, z.stderr
+    r = sweep(*grid)
+    assert r.returncode == 0, r.stderr
+    lines = (out / "results.csv").read_text().splitlines()
+    header = lines[0].split(",")
+    rows = {tuple(c[2:11]): dict(zip(header, c, strict=True)) for c in (ln.split(",") for ln in lines[1:])
+            if c[1] == "zenoh"}
+    ref = {tuple(c[2:11]): dict(zip(header, c, strict=True)) for c in (ln.split(",") for ln in lines[1:])
+           if c[1] == "reference"}
+    assert len(rows) == len(ref) == 4
+    assert rows.keys() == ref.keys()
+    for key, row in rows.items():
+        for column in ("rms_distance_error", "max_distance_error", "orientation_error_deg", "drift_speed"):
+            assert float(row[column]) == pytest.approx(float(ref[key][column]), rel=1e-9, abs=1e-12), (key, column)
+        assert row["converged"] == ref[key]["converged"]
+    assert not (out / "zenoh-runs").exists()  # finished runs are cleaned up
+    assert mentioning(str(out)) == []
+    assert "## Backends" in (out / "report.md").read_text()
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not _zenoh_ok(), reason="`formation run` (coordinator.commands) is not installed")
+def test_ctrl_c_stops_zenoh_runs_and_every_process(tmp_path: Path) -> None:
+    out = tmp_path / "zi"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "formation", "sweep", RECTANGLE, "--backend", "zenoh", "--jobs", "2", "--seeds", "2",
+         "--port-base", "47430", "--out", str(out), "--no-report"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV, cwd=ROOT, start_new_session=True)
+    try:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and len(mentioning(str(out))) < 4:  # the runs and their agents are up
+            time.sleep(0.2)
+        assert len(mentioning(str(out))) >= 4
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 130, err
+    deadline = time.monotonic() + 10
+    while mentioning(str(out)) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert mentioning(str(out)) == []
+    assert (out / "results.csv").read_text().count("\n") == 1  # interrupted Zenoh runs are not results
