@@ -1,0 +1,445 @@
+"""World truth of a run, as the coordinator (or the reference simulator) sees it.
+
+:class:`WorldRecorder` is what the coordinator calls once per tick; it buffers the state in
+preallocated arrays and sends it to Rerun column-wise every ``batch_ticks`` ticks (and, when
+streaming to a live viewer, at least every ``max_delay_s`` seconds of wall time so that the
+viewer keeps up), which keeps the cost per tick to a few array copies. :class:`WorldLog` turns
+a batch of states into Rerun columns and is shared with the reference recorder (:mod:`recording.reference`).
+
+What is logged (entity paths in :mod:`recording.entities`): positions with labels, a trail,
+the shape edges as lines (orientation edges in red, with their desired vectors as arrows from
+``p_i``), the nearest target formation as a faint ghost, the centroid, each agent's local frame
+as a transform with axes, the velocities as arrows (world frame), and the time series of every
+edge's distance error, every orientation edge's angle error (degrees), the potential ``V``,
+``|p - p*|`` and their ``log10``; per-agent latency/stale/lost counts; a text log.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from pathlib import Path
+from types import TracebackType
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from formation.analysis import Analysis
+from formation.metrics import distance_errors, orientation_errors_deg, potential
+from formation.model import FormationModel
+from formation.spec import FormationSpec
+from recording import entities as ent
+from recording.blueprint import default_blueprint, upright_path
+from recording.stream import open_stream, set_time, time_columns
+
+if TYPE_CHECKING:
+    import rerun as rr
+
+FloatArray = NDArray[np.float64]
+
+#: Text log levels accepted by :meth:`WorldRecorder.event`.
+LEVELS = ("TRACE", "DEBUG", "INFO", "WARN", "ERROR", "CRITICAL")
+MODES = ("lockstep", "realtime")
+#: With a live viewer, buffered rows are sent at least this often (s of wall time).
+LIVE_DELAY_S = 0.25
+#: The static y-flip that makes Rerun's y-down 2-D views show the world y-up.
+Y_FLIP = np.diag([1.0, -1.0, 1.0])
+
+
+def frame_quaternions(frames: FloatArray) -> NDArray[np.float32]:
+    """Unit quaternions ``(x, y, z, w)`` (n, 4) of the local frames ``R_i`` (n, d, d).
+
+    2-D frames are rotations about the z axis of the 3-D scene the viewer draws them in.
+    """
+    from scipy.spatial.transform import Rotation
+
+    n, d = frames.shape[0], frames.shape[1]
+    full = np.tile(np.eye(3), (n, 1, 1))
+    full[:, :d, :d] = frames
+    quat: NDArray[np.float32] = Rotation.from_matrix(full).as_quat().astype(np.float32)
+    return quat
+
+
+def scale_of(model: FormationModel) -> float:
+    """A length (m) to size markers by: the median desired edge length."""
+    return float(np.median(model.distances))
+
+
+def nearest_targets(model: FormationModel, target: FloatArray, positions: FloatArray) -> FloatArray:
+    """:func:`formation.metrics.nearest_target` for a batch: ``positions`` (B, n, d) -> (B, n, d).
+
+    With orientation control: the target translated to each centroid; without: the target moved
+    by the best orthogonal map (reflections allowed) onto each configuration (batched Procrustes).
+    """
+    centroid = positions.mean(axis=1, keepdims=True)  # (B, 1, d)
+    a = target - target.mean(axis=0)
+    if model.orient_edges.shape[0]:
+        out: FloatArray = a[None] + centroid
+        return out
+    b = positions - centroid
+    u, _, vt = np.linalg.svd(np.einsum("na,bnc->bac", a, b))
+    rot = u @ vt  # (B, d, d)
+    out = np.einsum("na,bac->bnc", a, rot) + centroid
+    return out
+
+
+def _pad3(v: FloatArray) -> FloatArray:
+    """(..., d) -> (..., 3) with zero z for 2-D."""
+    if v.shape[-1] == 3:
+        return v
+    out: FloatArray = np.concatenate([v, np.zeros(v.shape[:-1] + (1,))], axis=-1)
+    return out
+
+
+def summary_text(summary: dict[str, Any]) -> str:
+    """One line for the text log at the end of a run, from a ``summary.json`` dict."""
+    rate = summary.get("measured_rate")
+    orient = summary.get("orientation_error_deg") or []
+    parts = [
+        f"run end: {summary.get('spec', '?')} ({summary.get('backend', '?')}), {summary.get('ticks', '?')} ticks",
+        f"converged={summary.get('converged')}",
+        f"max |e| = {float(summary.get('max_distance_error', math.nan)):.3e} m",
+    ]
+    if orient:
+        parts.append("orientation error " + ", ".join(f"{float(x):.3e}" for x in orient) + " deg")
+    parts.append(f"|p - p*| = {float(summary.get('final_target_error', math.nan)):.3e} m")
+    if rate is not None:
+        predicted = float(summary.get("predicted_rate_discrete", math.nan))
+        parts.append(f"rate {float(rate):.4g} 1/s (predicted {predicted:.4g})")
+    return "; ".join(parts)
+
+
+class WorldLog:
+    """Logs world truth of one formation into a recording stream (static layer + batches)."""
+
+    def __init__(self, rec: rr.RecordingStream, model: FormationModel, target: FloatArray) -> None:
+        import rerun as rr
+
+        self.rr = rr
+        self.rec = rec
+        self.model = model
+        self.target = target
+        self.d = model.d
+        self.ids = [int(i) for i in model.ids]
+        self.edge_names = [ent.edge_name(self.ids[a], self.ids[b]) for a, b in model.edges]
+        self.orient_names = [ent.edge_name(self.ids[a], self.ids[b]) for a, b in model.orient_edges]
+        self.quats = frame_quaternions(model.frames)
+        self.Points: Any = rr.Points2D if self.d == 2 else rr.Points3D
+        self.Lines: Any = rr.LineStrips2D if self.d == 2 else rr.LineStrips3D
+        self.Arrows: Any = rr.Arrows2D if self.d == 2 else rr.Arrows3D
+        self._trail_end: FloatArray | None = None  # last point of the trail logged so far (n, d)
+
+    # ------------------------------------------------------------------ static layer
+
+    def log_static(self) -> None:
+        """Everything that does not change with time: labels, colours, sizes, series names."""
+        rr, rec, model = self.rr, self.rec, self.model
+        n = model.n
+        s = scale_of(model)
+        colours = ent.agent_colours(n)
+        labels = [str(i) for i in self.ids]
+        if self.d == 3:
+            rec.log(ent.WORLD, rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+        else:  # Rerun's 2-D views draw y down: flip once so that the world is drawn y-up
+            rec.log(ent.WORLD, rr.Transform3D(mat3x3=Y_FLIP), static=True)
+        rec.log(ent.POSITIONS, self.Points.from_fields(colors=colours, labels=labels, radii=0.05 * s,
+                                                     show_labels=True), static=True)
+        rec.log(ent.TRAIL, self.Lines.from_fields(colors=colours, radii=0.006 * s), static=True)
+        rec.log(ent.VELOCITY, self.Arrows.from_fields(colors=colours, radii=0.006 * s), static=True)
+        rec.log(ent.CENTROID, self.Points.from_fields(colors=[ent.CENTROID_COLOUR], radii=0.025 * s,
+                                                    labels=["centroid"], show_labels=False), static=True)
+        # the ghost: in 2-D wide and drawn under everything; in 3-D (no draw order) thinner than the truth
+        if self.d == 2:
+            ghost_points = self.Points.from_fields(colors=[ent.TARGET_COLOUR], radii=0.06 * s, draw_order=-10.0)
+            ghost_lines = self.Lines.from_fields(colors=[ent.TARGET_COLOUR], radii=0.02 * s, draw_order=-10.0)
+        else:
+            ghost_points = self.Points.from_fields(colors=[ent.TARGET_COLOUR], radii=0.03 * s)
+            ghost_lines = self.Lines.from_fields(colors=[ent.TARGET_COLOUR], radii=0.004 * s)
+        rec.log(ent.TARGET, ghost_points, static=True)
+        rec.log(ent.TARGET_EDGES, ghost_lines, static=True)
+        oriented = {frozenset((int(a), int(b))) for a, b in model.orient_edges}
+        for name, (a, b) in zip(self.edge_names, model.edges, strict=True):
+            is_o = frozenset((int(a), int(b))) in oriented
+            rec.log(f"{ent.EDGES}/{name}", self.Lines.from_fields(
+                colors=[ent.ORIENTATION_COLOUR if is_o else ent.EDGE_COLOUR], radii=(0.014 if is_o else 0.008) * s,
+                labels=[name], show_labels=False), static=True)
+            rec.log(f"{ent.DISTANCE_ERROR}/{name}", rr.SeriesLines(names=[f"e {name} (m)"]), static=True)
+        for k, (name, vec) in enumerate(zip(self.orient_names, model.orient_vectors, strict=True)):
+            rec.log(f"{ent.ORIENTATION}/{name}", self.Arrows.from_fields(
+                vectors=[vec], colors=[(*ent.ORIENTATION_COLOUR[:3], 110)], radii=0.01 * s,
+                labels=[f"desired {name}"], show_labels=False), static=True)
+            rec.log(f"{ent.ORIENTATION_ERROR}/{name}", rr.SeriesLines(names=[f"angle error {name} (deg)"],
+                                                                     colors=[ent.series_colour(k)]), static=True)
+        axis = 0.3 * s
+        for k, agent_id in enumerate(self.ids):
+            path = ent.agent_path(agent_id)
+            if self.d == 3:
+                rec.log(path, rr.TransformAxes3D(axis_length=axis), static=True)
+            else:
+                rec.log(f"{path}/axes", rr.Arrows2D(origins=[[0.0, 0.0], [0.0, 0.0]],
+                                                    vectors=[[axis, 0.0], [0.0, axis]],
+                                                    colors=ent.AXIS_COLOURS[:2], radii=0.006 * s), static=True)
+                rec.log(upright_path(agent_id), rr.Transform3D(mat3x3=Y_FLIP), static=True)
+            colour = [ent.agent_colour(k)]
+            rec.log(ent.agent_metric_path(ent.LATENCY, agent_id),
+                    rr.SeriesLines(names=[f"agent {agent_id} latency (ms)"], colors=colour), static=True)
+            rec.log(ent.agent_metric_path(ent.STALE, agent_id),
+                    rr.SeriesLines(names=[f"agent {agent_id} stale"], colors=colour), static=True)
+            rec.log(ent.agent_metric_path(ent.LOST, agent_id),
+                    rr.SeriesLines(names=[f"agent {agent_id} lost"], colors=colour), static=True)
+        rec.log(ent.POTENTIAL, rr.SeriesLines(names=["V (unit gains)"]), static=True)
+        rec.log(ent.TARGET_ERROR, rr.SeriesLines(names=["|p - p*| (m)"]), static=True)
+        rec.log(f"{ent.LOG10}/target_error",
+                rr.SeriesLines(names=["log10 |p - p*|"], colors=[ent.LOG10_TARGET_COLOUR]), static=True)
+        rec.log(f"{ent.LOG10}/max_distance_error",
+                rr.SeriesLines(names=["log10 max |e_k|"], colors=[ent.LOG10_DISTANCE_COLOUR]), static=True)
+
+    # ------------------------------------------------------------------ batches
+
+    def log_batch(self, ticks: NDArray[np.int64], sim_time: FloatArray, positions: FloatArray,
+                  velocities: FloatArray | None, wall_time: FloatArray | None = None,
+                  ghost_every: int | None = None, trail_every: int | None = None) -> None:
+        """Log ``B`` ticks: ``ticks`` (B,), ``sim_time`` (B,) s, ``positions``/``velocities`` (B, n, d) world.
+
+        ``wall_time`` (B,) Unix seconds or ``None``; ``velocities`` ``None`` logs no arrows. The
+        target ghost is logged at every ``ghost_every``-th row (``None``: at the first row only), a
+        trail segment (the path since the previous segment) every ``trail_every`` rows (``None``:
+        one segment, at the last row).
+        """
+        rr, rec, model = self.rr, self.rec, self.model
+        B, n, d = positions.shape
+        if B == 0:
+            return
+        idx = time_columns(ticks, sim_time, wall_time)
+        flat = positions.reshape(B * n, d).astype(np.float32)
+        per_row = np.full(B, n)
+        rec.send_columns(ent.POSITIONS, indexes=idx, columns=self.Points.columns(positions=flat).partition(per_row))
+        self._log_trail(ticks, sim_time, positions, wall_time, trail_every)
+        if velocities is not None:
+            rec.send_columns(ent.VELOCITY, indexes=idx, columns=self.Arrows.columns(
+                origins=flat, vectors=velocities.reshape(B * n, d).astype(np.float32)).partition(per_row))
+        rec.send_columns(ent.CENTROID, indexes=idx, columns=self.Points.columns(positions=positions.mean(axis=1)))
+        for name, (a, b) in zip(self.edge_names, model.edges, strict=True):
+            strips = np.stack([positions[:, a], positions[:, b]], axis=1).astype(np.float32)  # (B, 2, d)
+            rec.send_columns(f"{ent.EDGES}/{name}", indexes=idx, columns=self.Lines.columns(strips=strips))
+        for name, (a, _b) in zip(self.orient_names, model.orient_edges, strict=True):
+            rec.send_columns(f"{ent.ORIENTATION}/{name}", indexes=idx,
+                             columns=self.Arrows.columns(origins=positions[:, a].astype(np.float32)))
+        translations = _pad3(positions).astype(np.float32)
+        for k, agent_id in enumerate(self.ids):
+            rec.send_columns(ent.agent_path(agent_id), indexes=idx, columns=rr.Transform3D.columns(
+                translation=translations[:, k], quaternion=np.repeat(self.quats[k][None], B, axis=0)))
+        # time series
+        errs = distance_errors(model, positions)  # (B, m)
+        for j, name in enumerate(self.edge_names):
+            rec.send_columns(f"{ent.DISTANCE_ERROR}/{name}", indexes=idx,
+                             columns=rr.Scalars.columns(scalars=errs[:, j]))
+        if self.orient_names:
+            phi = orientation_errors_deg(model, positions)  # (B, mo)
+            for j, name in enumerate(self.orient_names):
+                rec.send_columns(f"{ent.ORIENTATION_ERROR}/{name}", indexes=idx,
+                                 columns=rr.Scalars.columns(scalars=phi[:, j]))
+        rec.send_columns(ent.POTENTIAL, indexes=idx, columns=rr.Scalars.columns(scalars=potential(model, positions)))
+        near = nearest_targets(model, self.target, positions)
+        terr = np.linalg.norm((positions - near).reshape(B, n * d), axis=1)
+        rec.send_columns(ent.TARGET_ERROR, indexes=idx, columns=rr.Scalars.columns(scalars=terr))
+        tiny = np.finfo(float).tiny
+        rec.send_columns(f"{ent.LOG10}/target_error", indexes=idx,
+                         columns=rr.Scalars.columns(scalars=np.log10(np.maximum(terr, tiny))))
+        worst = np.max(np.abs(errs), axis=1)
+        rec.send_columns(f"{ent.LOG10}/max_distance_error", indexes=idx,
+                         columns=rr.Scalars.columns(scalars=np.log10(np.maximum(worst, tiny))))
+        # the ghost of the nearest target formation, every ``ghost_every`` rows (default: the first row)
+        rows = np.arange(0, B, ghost_every or B)
+        ghosts = near[rows]  # (G, n, d)
+        gidx = time_columns(ticks[rows], sim_time[rows], None if wall_time is None else wall_time[rows])
+        G, m = rows.size, model.edges.shape[0]
+        rec.send_columns(ent.TARGET, indexes=gidx, columns=self.Points.columns(
+            positions=ghosts.reshape(G * n, d).astype(np.float32)).partition(np.full(G, n)))
+        gstrips = np.stack([ghosts[:, model.edges[:, 0]], ghosts[:, model.edges[:, 1]]], axis=2)  # (G, m, 2, d)
+        rec.send_columns(ent.TARGET_EDGES, indexes=gidx, columns=self.Lines.columns(
+            strips=gstrips.reshape(G * m, 2, d).astype(np.float32)).partition(np.full(G, m)))
+
+    def _log_trail(self, ticks: NDArray[np.int64], sim_time: FloatArray, positions: FloatArray,
+                   wall_time: FloatArray | None, every: int | None) -> None:
+        """Trail segments: each row holds, per agent, the path since the previous row's segment.
+
+        The blueprint shows every segment up to the time cursor, which draws the whole trail.
+        """
+        B, n, _ = positions.shape
+        ends = np.arange((every or B) - 1, B, every or B)
+        if ends.size == 0 or ends[-1] != B - 1:
+            ends = np.append(ends, B - 1)
+        strips: list[FloatArray] = []
+        start = 0
+        for end in ends:
+            seg = positions[start:end + 1]  # (L, n, d)
+            if self._trail_end is not None:
+                seg = np.concatenate([self._trail_end[None], seg], axis=0)
+            strips.extend(seg[:, i].astype(np.float32) for i in range(n))
+            self._trail_end = positions[end].copy()
+            start = end + 1
+        idx = time_columns(ticks[ends], sim_time[ends], None if wall_time is None else wall_time[ends])
+        self.rec.send_columns(ent.TRAIL, indexes=idx,
+                              columns=self.Lines.columns(strips=strips).partition(np.full(ends.size, n)))
+
+    def log_agent_stats(self, agent_id: int, ticks: NDArray[np.int64], sim_time: FloatArray,
+                        latency_ms: FloatArray, stale: NDArray[np.int64], lost: NDArray[np.int64],
+                        wall_time: FloatArray | None = None) -> None:
+        """Per-agent series; rows where ``latency_ms`` is NaN get no latency point."""
+        rr, rec = self.rr, self.rec
+        if ticks.size == 0:
+            return
+        idx = time_columns(ticks, sim_time, wall_time)
+        for series, values in ((ent.STALE, stale), (ent.LOST, lost)):
+            rec.send_columns(ent.agent_metric_path(series, agent_id), indexes=idx,
+                             columns=rr.Scalars.columns(scalars=values))
+        ok = np.isfinite(latency_ms)
+        if np.any(ok):
+            lidx = time_columns(ticks[ok], sim_time[ok], None if wall_time is None else wall_time[ok])
+            rec.send_columns(ent.agent_metric_path(ent.LATENCY, agent_id), indexes=lidx,
+                             columns=rr.Scalars.columns(scalars=latency_ms[ok]))
+
+    def log_event(self, text: str, level: str, tick: int, sim_time: float, wall_time: float | None) -> None:
+        """A text log line at ``tick``."""
+        set_time(self.rec, tick, sim_time, wall_time)
+        self.rec.log(ent.LOG, self.rr.TextLog(text, level=level))
+
+
+class WorldRecorder:
+    """The coordinator's recorder: world truth, per-agent statistics and the run's text log.
+
+    Writes ``out_dir/parts/world.rrd`` (merged with the agents' parts by
+    :func:`recording.merge.merge_recordings`) with the shared ``recording_id``, and the default
+    blueprint. ``mode`` is the run mode (``"lockstep"`` or ``"realtime"``); real-time runs also
+    get a ``wall_time`` timeline. ``live_url`` additionally streams to a viewer (gRPC URL).
+    Rows are sent every ``batch_ticks`` ticks, and with ``live_url`` at least every
+    ``max_delay_s`` seconds (default :data:`LIVE_DELAY_S`).
+    """
+
+    def __init__(self, spec: FormationSpec, analysis: Analysis, out_dir: Path, recording_id: str, mode: str,
+                 *, live_url: str | None = None, batch_ticks: int = 500,
+                 max_delay_s: float | None = None) -> None:
+        if mode not in MODES:
+            raise ValueError(f"mode: expected one of {', '.join(MODES)}, got {mode!r}")
+        if batch_ticks < 1:
+            raise ValueError(f"batch_ticks: expected an integer >= 1, got {batch_ticks}")
+        self.spec = spec
+        self.model = analysis.model
+        self.mode = mode
+        self.path = Path(out_dir) / "parts" / "world.rrd"
+        self.rec = open_stream(recording_id, self.path, default_blueprint(spec), live_url)
+        self.rec.send_recording_name(f"{spec.name} ({mode})")
+        self.log = WorldLog(self.rec, self.model, analysis.target)
+        self.log.log_static()
+        n, d = self.model.n, self.model.d
+        self.batch_ticks = batch_ticks
+        # a live viewer wants rows soon; a file only wants few, large chunks
+        default_delay = LIVE_DELAY_S if live_url else math.inf
+        self.max_delay_s = default_delay if max_delay_s is None else max_delay_s
+        self._ticks = np.zeros(batch_ticks, dtype=np.int64)
+        self._times = np.zeros(batch_ticks)
+        self._walls = np.zeros(batch_ticks)
+        self._p = np.zeros((batch_ticks, n, d))
+        self._v = np.zeros((batch_ticks, n, d))
+        self._count = 0
+        self._last_flush = time.monotonic()
+        self._now: tuple[int, float, float | None] = (0, 0.0, time.time() if mode == "realtime" else None)
+        self._stats: dict[int, list[tuple[int, float, float, float, int, int]]] = {}
+        self._closed = False
+        self.busy_s = 0.0  # time spent inside tick/agent_stats/event (the caller's loop), s
+        self.ticks_seen = 0
+        self.event(f"run start: spec {spec.name!r}, {n} agents, {d}-D, {self.model.edges.shape[0]} edges, "
+                   f"{self.model.orient_edges.shape[0]} orientation edges, mode {mode}, dt = {spec.run.dt} s")
+
+    def tick(self, k: int, sim_time: float, positions: FloatArray, velocities: FloatArray,
+             wall_time: float | None = None) -> None:
+        """Record the true state at tick ``k``: ``positions`` and ``velocities`` (n, d), world frame.
+
+        ``velocities`` are the commanded world-frame velocities applied from tick ``k`` to ``k+1``
+        (m/s). ``wall_time`` is Unix time in seconds (real-time runs; default: now).
+        """
+        t0 = time.perf_counter()
+        if positions.shape != self._p.shape[1:] or velocities.shape != self._p.shape[1:]:
+            raise ValueError(f"positions/velocities: expected shape {self._p.shape[1:]}, "
+                             f"got {positions.shape} and {velocities.shape}")
+        c = self._count
+        self._ticks[c] = k
+        self._times[c] = sim_time
+        wall = None
+        if self.mode == "realtime":
+            wall = time.time() if wall_time is None else wall_time
+            self._walls[c] = wall
+        self._p[c] = positions
+        self._v[c] = velocities
+        self._count = c + 1
+        self._now = (k, sim_time, wall)
+        if self._count == self.batch_ticks or time.monotonic() - self._last_flush > self.max_delay_s:
+            self.flush()
+        self.ticks_seen += 1
+        self.busy_s += time.perf_counter() - t0
+
+    def event(self, text: str, level: str = "INFO") -> None:
+        """A line of the run's text log at the current tick (``level`` one of :data:`LEVELS`)."""
+        t0 = time.perf_counter()
+        lvl = level.upper()
+        if lvl not in LEVELS:
+            raise ValueError(f"level: expected one of {', '.join(LEVELS)}, got {level!r}")
+        k, t, wall = self._now
+        self.log.log_event(text, lvl, k, t, wall)
+        self.busy_s += time.perf_counter() - t0
+
+    def agent_stats(self, agent_id: int, latency_ms: float | None, stale: int, lost: int, k: int,
+                    sim_time: float) -> None:
+        """Per-agent link statistics at tick ``k``.
+
+        ``latency_ms``: message latency (ms, ``None`` if unknown); ``stale``: readings the agent
+        used at tick ``k`` that were older than the spec's delay (held or late); ``lost``: lost
+        readings so far (cumulative). Buffered and sent with the next batch.
+        """
+        t0 = time.perf_counter()
+        wall = time.time() if self.mode == "realtime" else math.nan
+        row = (k, sim_time, wall, math.nan if latency_ms is None else float(latency_ms), int(stale), int(lost))
+        self._stats.setdefault(int(agent_id), []).append(row)
+        self.busy_s += time.perf_counter() - t0
+
+    def flush(self) -> None:
+        """Send what is buffered (called automatically; cheap when nothing is pending)."""
+        c = self._count
+        if c:
+            walls = self._walls[:c] if self.mode == "realtime" else None
+            self.log.log_batch(self._ticks[:c], self._times[:c], self._p[:c], self._v[:c], walls)
+            self._count = 0
+        for agent_id, rows in self._stats.items():
+            if not rows:
+                continue
+            arr = np.array(rows, dtype=np.float64)
+            self.log.log_agent_stats(
+                agent_id, arr[:, 0].astype(np.int64), arr[:, 1], arr[:, 3], arr[:, 4].astype(np.int64),
+                arr[:, 5].astype(np.int64), arr[:, 2] if self.mode == "realtime" else None)
+            rows.clear()
+        self._last_flush = time.monotonic()
+
+    def close(self) -> Path:
+        """Flush, finish the file and return its path (``out_dir/parts/world.rrd``). Idempotent.
+
+        The text log gets a DEBUG line with the time the caller's loop spent in the recorder.
+        """
+        if not self._closed:
+            self._closed = True
+            self.flush()
+            per_tick = 1e6 * self.busy_s / max(self.ticks_seen, 1)
+            k, t, wall = self._now
+            self.log.log_event(f"recording cost: {per_tick:.1f} us per tick in the coordinator loop "
+                               f"({self.ticks_seen} ticks)", "DEBUG", k, t, wall)
+            self.rec.flush()
+            self.rec.disconnect()
+        return self.path
+
+    def __enter__(self) -> WorldRecorder:
+        return self
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> None:
+        self.close()

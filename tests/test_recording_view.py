@@ -1,0 +1,87 @@
+"""``formation view``: errors, and the web viewer served on loopback as a real child process."""
+
+from __future__ import annotations
+
+import signal
+import socket
+import subprocess
+import time
+import urllib.request
+from collections.abc import Callable
+from pathlib import Path
+
+import pytest
+
+from formation.cli import main
+from recording.viewer import web_url
+from tests.recording_support import ROOT, alive, children_of, formation, free_port
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("view") / "run"
+    assert main(["simulate", str(ROOT / "specs" / "rectangle_2d.toml"), "--out", str(out), "--quiet",
+                 "--ticks", "50"]) == 0
+    return out
+
+
+def test_view_errors_are_one_line(tmp_path: Path, run_dir: Path, cli: Callable[..., tuple[int, str, str]]) -> None:
+    assert cli("view", str(tmp_path / "nope")) == (
+        2, "", f"formation: error: {tmp_path / 'nope'}: no such directory (expected the --out DIR of formation "
+               "run/simulate)\n")
+    assert cli("view", str(tmp_path)) == (
+        2, "", f"formation: error: {tmp_path}: no recording.rrd (was the run made with --no-record?)\n")
+    assert cli("view", str(run_dir), "--web", "--web-port", "0") == (
+        2, "", "formation: error: --web-port: expected a port in 1..65535, got 0\n")
+    port = free_port()
+    assert cli("view", str(run_dir), "--web", "--web-port", str(port), "--grpc-port", str(port)) == (
+        2, "", f"formation: error: --web-port and --grpc-port must differ, both are {port}\n")
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", port))
+        busy.listen()
+        assert cli("view", str(run_dir), "--web", "--web-port", str(port), "--grpc-port", str(free_port())) == (
+            4, "", f"formation: error: port {port} on 127.0.0.1 is already in use\n")
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_view_web_serves_and_stops_cleanly(run_dir: Path, sig: signal.Signals) -> None:
+    web, grpc = free_port(), free_port()
+    proc = subprocess.Popen(formation("view", str(run_dir), "--web", "--web-port", str(web), "--grpc-port", str(grpc)),
+                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout is not None
+        url = proc.stdout.readline().strip()
+        assert url == web_url(web, grpc)
+        assert url == (f"http://127.0.0.1:{web}/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A{grpc}%2Fproxy"
+                       "&renderer=webgl")
+        with urllib.request.urlopen(url, timeout=10) as page:
+            assert page.status == 200
+            assert b"re_viewer" in page.read()
+        kids = children_of(proc.pid)
+        assert kids, "the viewer server runs as a child"
+        proc.send_signal(sig)
+        _, err = proc.communicate(timeout=20)
+        assert proc.returncode == 130
+        assert err.splitlines()[-1] == "formation: interrupted"
+        deadline = time.monotonic() + 5
+        while any(alive(k) for k in kids) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert not any(alive(k) for k in kids)
+        with socket.socket() as s:
+            assert s.connect_ex(("127.0.0.1", web)) != 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+
+
+def test_native_viewer_without_a_display_fails_in_one_line(run_dir: Path) -> None:
+    import os
+
+    env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY", "WAYLAND_SOCKET")}
+    done = subprocess.run(formation("view", str(run_dir)), cwd=ROOT, env=env, capture_output=True, text=True,
+                          timeout=60, check=False)
+    assert done.returncode == 4
+    assert done.stderr.startswith("formation: error: the native viewer exited with code ")
+    assert done.stderr.endswith("(no display? use --web and open the URL in a browser)\n")
+    assert done.stderr.count("\n") == 1
