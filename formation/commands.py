@@ -13,7 +13,7 @@ import numpy as np
 from formation.analysis import Analysis, analyse, format_report
 from formation.errors import SpecError, UsageError
 from formation.metrics import summarise
-from formation.outputs import prepare_out_dir, write_summary, write_trajectory
+from formation.outputs import prepare_out_dir, write_spec_copy, write_summary, write_trajectory
 from formation.spec import FormationSpec, load_spec
 
 
@@ -84,6 +84,8 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         reflected=analysis.reflected, wall_time_s=traj.wall_time_s, ticks=traj.ticks,
     )
     summary["lost_readings"] = {str(int(i)): int(c) for i, c in zip(model.ids, traj.lost, strict=True)}
+    summary["spec_path"] = str(Path(args.spec).resolve())
+    write_spec_copy(out, args.spec)
     write_trajectory(out, traj.t, traj.p, model.ids)
     if not args.no_record:
         record_reference(args, spec, analysis, traj, out)

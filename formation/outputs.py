@@ -20,6 +20,9 @@ from formation.errors import UsageError
 
 SUMMARY = "summary.json"
 TRAJECTORY = "trajectory.npz"
+SPEC_COPY = "spec.toml"
+#: Output files are ordinary readable files (mkstemp creates them 0600).
+FILE_MODE = 0o644
 
 
 def prepare_out_dir(path: str | Path) -> Path:
@@ -51,6 +54,7 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
     try:
         with os.fdopen(fd, "wb") as f:
             f.write(data)
+        os.chmod(tmp, FILE_MODE)
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
@@ -71,10 +75,19 @@ def write_trajectory(out: Path, t: NDArray[np.float64], p: NDArray[np.float64], 
     try:
         with os.fdopen(fd, "wb") as f:
             np.savez(f, t=t, p=p, ids=ids)
+        os.chmod(tmp, FILE_MODE)
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+    return path
+
+
+def write_spec_copy(out: Path, spec_path: str | Path) -> Path:
+    """Copy the spec file into the output directory as ``spec.toml``, so the directory is
+    self-contained (``formation plot DIR`` reads it back)."""
+    path = out / SPEC_COPY
+    atomic_write_bytes(path, Path(spec_path).read_bytes())
     return path
 
 

@@ -14,9 +14,9 @@ from typing import Any
 import numpy as np
 
 from formation.errors import UsageError
+from formation.outputs import SPEC_COPY
 
 RECORDING = "recording.rrd"
-SPEC_COPY = "spec.toml"
 
 
 def register(sub: Any) -> None:
