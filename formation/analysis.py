@@ -17,6 +17,7 @@ from formation.errors import IllPosedError
 from formation.frames import rotation_angle_deg
 from formation.model import FormationModel, compile_model
 from formation.rigidity import (
+    degeneracy_tolerance,
     generic_rank,
     infinitesimal_rank,
     realise,
@@ -30,10 +31,6 @@ FloatArray = NDArray[np.float64]
 
 #: Relative tolerance (times the largest distance) below which constraints count as met.
 REALISATION_TOL = 1e-9
-#: A target whose rigidity matrix has a singular value below this (relative) is degenerate. The
-#: realisation meets distances to ~1e-9 relative, so a configuration that is truly degenerate
-#: (collinear, say) is found only within ~sqrt(1e-9) of it: rounding-level tolerances would miss it.
-DEGENERATE_TOL = 1e-4
 #: Above this many degrees of freedom the paper's (incorrect) rate is not computed for comparison.
 PAPER_RATE_MAX_DOF = 600
 #: ``formation check`` lists the target positions of at most this many agents.
@@ -165,7 +162,7 @@ def analyse(spec: FormationSpec, seed: int = 0) -> Analysis:
         target, residual = full.positions, full.residual
     else:
         target, residual = shape_only.positions, shape_only.residual
-    t_rank = infinitesimal_rank(target, model.edges, rel_tol=DEGENERATE_TOL)
+    t_rank = infinitesimal_rank(target, model.edges, abs_tol=degeneracy_tolerance(residual, scale))
     if t_rank < required:
         raise IllPosedError(
             "edges",

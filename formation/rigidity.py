@@ -58,8 +58,8 @@ def rigid_rank(n: int, d: int) -> int:
     return n * d - trivial_motion_count(n, d)
 
 
-def matrix_rank(matrix: FloatArray, scale: float = 1.0, rel_tol: float | None = None) -> int:
-    """Numerical rank: singular values above ``rel_tol * max(s_max, scale)`` count.
+def matrix_rank(matrix: FloatArray, scale: float = 1.0, rel_tol: float | None = None, abs_tol: float = 0.0) -> int:
+    """Numerical rank: singular values above ``max(rel_tol * max(s_max, scale), abs_tol)`` count.
 
     The default ``rel_tol`` is rounding level (``1e3 * eps * max(shape)``).
     """
@@ -70,13 +70,26 @@ def matrix_rank(matrix: FloatArray, scale: float = 1.0, rel_tol: float | None = 
         return 0
     if rel_tol is None:
         rel_tol = max(matrix.shape) * np.finfo(float).eps * 1e3
-    return int(np.sum(s > rel_tol * max(float(s[0]), scale)))
+    return int(np.sum(s > max(rel_tol * max(float(s[0]), scale), abs_tol)))
 
 
-def infinitesimal_rank(positions: FloatArray, edges: IntArray, rel_tol: float | None = None) -> int:
-    """``rank R(p)`` at the given positions (see :func:`matrix_rank` for ``rel_tol``)."""
+def infinitesimal_rank(positions: FloatArray, edges: IntArray, abs_tol: float = 0.0) -> int:
+    """``rank R(p)`` at the given positions (see :func:`matrix_rank` for ``abs_tol``, metres)."""
     scale = float(np.max(np.abs(positions))) if positions.size else 1.0
-    return matrix_rank(rigidity_matrix(positions, edges), scale, rel_tol)
+    return matrix_rank(rigidity_matrix(positions, edges), scale, abs_tol=abs_tol)
+
+
+def degeneracy_tolerance(residual: float, scale: float) -> float:
+    """Singular value (m) of ``R`` below which a *realised* target counts as degenerate.
+
+    A realisation that meets the distances to ``residual`` metres can sit within ``h`` of a
+    degenerate (e.g. collinear) configuration with ``h^2 ~ residual * scale``, and there ``R`` has a
+    singular value ~ ``h``: only a configuration this close to degenerate is rejected. A genuine
+    but soft framework (a long strip: ``s_min / s_max ~ 1/n^2``) converges quadratically, so its
+    residual is at rounding level and its ``s_min`` is far above this bound.
+    """
+    floor = 1e-15 * scale
+    return float(np.sqrt(1e3 * max(residual, floor) * scale))
 
 
 def generic_rank(edges: IntArray, n: int, d: int, rng: np.random.Generator, trials: int = 3) -> int:
@@ -166,7 +179,7 @@ def _levenberg_marquardt(
             cost_new = float(r_new @ r_new)
             if np.isfinite(cost_new) and cost_new < cost:
                 x, r, cost = x_new, r_new, cost_new
-                mu = max(mu / 5.0, 1e-12)
+                mu = max(mu / 5.0, 1e-10)
                 break
             mu *= 8.0
             if mu > 1e12:
@@ -184,8 +197,9 @@ def realise(
     """Find positions meeting every distance and orientation constraint (Definition 2).
 
     Levenberg-Marquardt (sparse, :func:`_levenberg_marquardt`) on the residuals
-    ``(|z_k|^2 - d_k^2) / (2 d_k)`` (~ ``|z_k| - d_k`` near a solution) and ``z_o - v_o``, with the
-    centroid pinned to that of ``start``; first from ``start`` (so the realisation found is the one
+    ``(|z_k|^2 - d_k^2) / (2 d_k)`` (~ ``|z_k| - d_k`` near a solution) and ``z_o - v_o`` (only
+    edge terms, so ``J^T J`` stays as sparse as the graph; the free translations are handled by
+    the damping and the centroid is then moved to that of ``start``); first from ``start`` (so the realisation found is the one
     the initial formation is near), then from random starts. Returns the best configuration
     found; ``residual <= tol * scale`` means the constraints are realisable.
     """
@@ -198,13 +212,10 @@ def realise(
     rows_o = m + np.repeat(np.arange(mo * d), 2)
     cols_o = np.stack([orient_edges[:, None, 0] * d + np.arange(d), orient_edges[:, None, 1] * d + np.arange(d)],
                       axis=-1).reshape(-1)
-    rows_c = m + mo * d + np.tile(np.arange(d), n)
-    cols_c = np.arange(n * d)
-    rows = np.concatenate([rows_e, rows_o, rows_c])
-    cols = np.concatenate([cols_e, cols_o, cols_c])
+    rows = np.concatenate([rows_e, rows_o])
+    cols = np.concatenate([cols_e, cols_o])
     vals_o = np.tile([-1.0, 1.0], mo * d)
-    vals_c = np.full(n * d, 1.0 / n)
-    shape = (m + mo * d + d, n * d)
+    shape = (m + mo * d, n * d)
 
     def residuals(x: FloatArray) -> FloatArray:
         p = x.reshape(n, d)
@@ -212,14 +223,13 @@ def realise(
         parts = [(np.sum(z * z, axis=1) - distances**2) / (2.0 * distances)]
         if mo:
             parts.append((edge_vectors(p, orient_edges) - orient_vectors).reshape(-1))
-        parts.append(p.mean(axis=0) - centroid)
         return np.concatenate(parts)
 
     def jacobian(x: FloatArray) -> csr_matrix:
         """Sparse Jacobian of ``residuals``: each edge row holds -z/d at the tail and +z/d at the head."""
         z = edge_vectors(x.reshape(n, d), edges) / distances[:, None]
         vals_e = np.concatenate([-z, z], axis=1).reshape(-1)
-        return csr_matrix((np.concatenate([vals_e, vals_o, vals_c]), (rows, cols)), shape=shape)
+        return csr_matrix((np.concatenate([vals_e, vals_o]), (rows, cols)), shape=shape)
 
     best: Realisation | None = None
     for attempt in range(attempts):
@@ -230,6 +240,7 @@ def realise(
         else:
             x0 = (centroid + scale * rng.standard_normal((n, d))).reshape(-1)
         p = _levenberg_marquardt(residuals, jacobian, x0, tol=1e-14 * scale).reshape(n, d)
+        p = p - p.mean(axis=0) + centroid  # translations are free: pin the centroid afterwards
         res = constraint_residual(p, edges, distances, orient_edges, orient_vectors)
         if best is None or res < best.residual:
             best = Realisation(p, res, attempt + 1)
