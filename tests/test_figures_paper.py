@@ -137,9 +137,15 @@ def test_plot_errors_are_one_line(paper_runs: dict[str, Path], tmp_path: Path,
     assert (code, out) == (2, "")
     assert err == f"formation: error: {missing}: no such directory (expected the --out DIR of formation run/simulate)\n"
     run = paper_runs["rectangle_2d"]
-    code, _, err = cli("plot", str(run))
+    bare = tmp_path / "bare"  # a run directory without its spec copy or recorded spec path
+    shutil.copytree(run, bare)
+    (bare / "spec.toml").unlink(missing_ok=True)
+    summary = json.loads((bare / "summary.json").read_text())
+    summary.pop("spec_path", None)
+    (bare / "summary.json").write_text(json.dumps(summary))
+    code, _, err = cli("plot", str(bare))
     assert code == 2
-    assert err == (f"formation: error: {run}: cannot find the run's spec (no spec.toml and summary.json has no "
+    assert err == (f"formation: error: {bare}: cannot find the run's spec (no spec.toml and summary.json has no "
                    "spec_path); pass --spec SPEC\n")
     code, _, err = cli("plot", str(run), "--spec", str(ROOT / "specs" / "tetrahedron_3d.toml"))
     assert code == 2

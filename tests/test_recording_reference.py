@@ -281,7 +281,7 @@ def test_no_record_writes_no_recording(tmp_path: Path) -> None:
     spec = tmp_path / "s.toml"
     spec.write_text(dumps(spec_dict("rectangle_2d")))
     assert main(["simulate", str(spec), "--out", str(tmp_path / "o"), "--quiet", "--ticks", "20", "--no-record"]) == 0
-    assert sorted(p.name for p in (tmp_path / "o").iterdir()) == ["summary.json", "trajectory.npz"]
+    assert sorted(p.name for p in (tmp_path / "o").iterdir()) == ["spec.toml", "summary.json", "trajectory.npz"]
 
 
 def test_spec_file_parses_as_documented() -> None:
