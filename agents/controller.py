@@ -1,0 +1,54 @@
+"""The controller of one agent: the core's control law fed with local-frame data only.
+
+:class:`LocalController` holds nothing but what the paper's agent ``i`` knows about its own
+constraints (desired squared distances, and for orientation edges the desired relative
+vectors) and the gains. Its only input is ``z`` (k, d), the relative positions of the
+neighbours *in the agent's own frame*, as produced by the sensor
+(:class:`formation.sensing.Sensor`). It never sees a world position or a rotation; that is
+what makes the trajectory independent of the non-orientation agents' frames (Lemma 2, checked
+in ``tests/test_distributed_lockstep.py``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from formation.control import control_command
+from formation.model import Neighbourhood
+from formation.spec import ControlSpec
+
+FloatArray = NDArray[np.float64]
+BoolArray = NDArray[np.bool_]
+
+
+@dataclass(frozen=True)
+class LocalController:
+    """Agent-side control law. Shapes: ``k`` neighbours (ascending id order), ``d`` dimensions.
+
+    ``distance_sq`` (k,) m^2; ``desired`` (k, d) m (read only where ``oriented``); ``oriented`` (k,).
+    """
+
+    distance_sq: FloatArray
+    desired: FloatArray
+    oriented: BoolArray
+    shape_gain: float
+    orientation_gain: float
+
+    @classmethod
+    def for_agent(cls, neighbourhood: Neighbourhood, control: ControlSpec) -> LocalController:
+        """The controller of the agent described by ``neighbourhood`` (its local constraint data)."""
+        return cls(
+            distance_sq=neighbourhood.distance_sq.copy(),
+            desired=neighbourhood.desired.copy(),
+            oriented=neighbourhood.oriented.copy(),
+            shape_gain=control.shape_gain,
+            orientation_gain=control.orientation_gain,
+        )
+
+    def command(self, z: FloatArray) -> FloatArray:
+        """Velocity command (d,) in the agent's local frame (m/s) from measurements ``z`` (k, d)."""
+        return control_command(z, self.distance_sq, self.desired, self.oriented,
+                               self.shape_gain, self.orientation_gain)

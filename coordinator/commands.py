@@ -1,0 +1,177 @@
+"""``formation run``, ``formation router`` and ``formation coordinator`` (Zenoh; imported lazily)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+from typing import Any
+
+from formation.errors import FormationError, UsageError
+from transport.keys import DEFAULT_RUN_ID, check_run_id
+from transport.session import DEFAULT_CONNECT_TIMEOUT_S, DEFAULT_LEASE_MS, DEFAULT_ROUTER_LISTEN
+
+_EPILOG_PIECES = (
+    "Key expressions are namespaced by --run-id (formation/<run-id>/...), so several runs can share "
+    "one router. See docs/protocol.md and docs/distributed.md."
+)
+
+
+def add_session_flags(p: argparse.ArgumentParser) -> None:
+    """``--connect``/``--listen``/``--lease-ms``/``--connect-timeout``/``--run-id`` of the pieces."""
+    p.add_argument("--connect", action="append", metavar="ENDPOINT",
+                   help="Zenoh endpoint of the router (repeatable; default tcp/127.0.0.1:7447)")
+    p.add_argument("--listen", action="append", metavar="ENDPOINT",
+                   help="also listen on ENDPOINT (repeatable); makes this process a Zenoh peer instead of a client")
+    p.add_argument("--run-id", default=DEFAULT_RUN_ID, metavar="ID",
+                   help=f"namespace of every key of the run (default {DEFAULT_RUN_ID!r})")
+    p.add_argument("--lease-ms", type=int, default=DEFAULT_LEASE_MS, metavar="N",
+                   help=f"Zenoh link lease: a silent process counts as gone after N ms (default {DEFAULT_LEASE_MS})")
+    p.add_argument("--connect-timeout", type=float, default=DEFAULT_CONNECT_TIMEOUT_S, metavar="SECONDS",
+                   help=f"keep trying to reach the router this long (default {DEFAULT_CONNECT_TIMEOUT_S:g})")
+
+
+def add_record_flags(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--no-record", action="store_true", help="do not write a recording part")
+    p.add_argument("--recording-id", metavar="ID",
+                   help="Rerun recording id shared by every process of the run (default: derived from --run-id)")
+    p.add_argument("--live-url", metavar="URL",
+                   help="also stream the recording to a running viewer (rerun+http://HOST:PORT/proxy)")
+
+
+def recording_id_for(args: argparse.Namespace) -> str | None:
+    """The recording id of a piece: ``--recording-id``, else one derived from the run id."""
+    if args.no_record:
+        return None
+    rid: str | None = args.recording_id
+    return rid if rid else f"formation-{args.run_id}"
+
+
+def register(sub: Any) -> None:
+    p = sub.add_parser(
+        "run", help="run a spec distributed: a router, a coordinator and one OS process per agent",
+        description="Run SPEC over Zenoh: start a router on a free loopback port (unless --connect is given), "
+                    "`formation coordinator` and one `formation agent --id N` process per agent; write "
+                    "DIR/summary.json (backend \"zenoh\"), DIR/trajectory.npz and DIR/recording.rrd. "
+                    "Ctrl-C stops every process, keeps the outputs so far and exits 130; otherwise the exit "
+                    "code is the coordinator's (3: an agent was lost with on_agent_loss = \"abort\").",
+        epilog=_EPILOG_PIECES)
+    p.add_argument("spec", metavar="SPEC", help="formation spec file (.toml)")
+    p.add_argument("--out", required=True, metavar="DIR", help="output directory (created if missing)")
+    p.add_argument("--connect", metavar="ENDPOINT", help="use this running router instead of starting one")
+    p.add_argument("--port", type=int, metavar="N", help="port of the local router (default: a free one)")
+    p.add_argument("--mode", choices=("lockstep", "realtime"), help="timing mode (default: the spec's run.mode)")
+    p.add_argument("--run-id", metavar="ID", help="namespace of the run's keys (default: a fresh random id)")
+    p.add_argument("--no-record", action="store_true", help="do not write recording.rrd")
+    p.add_argument("--quiet", action="store_true", help="no progress bar and no summary table")
+    p.add_argument("--spawn", action="store_true", help="open a live Rerun viewer and stream the run to it")
+    p.add_argument("--keep-parts", action="store_true", help="keep the per-process recording parts after merging")
+    p.add_argument("--wait-agents", type=float, default=60.0, metavar="SECONDS",
+                   help="how long the coordinator waits for every agent to come up (default 60)")
+    p.add_argument("--lease-ms", type=int, default=DEFAULT_LEASE_MS, metavar="N",
+                   help=f"Zenoh link lease of every process (default {DEFAULT_LEASE_MS})")
+    p.set_defaults(handler=cmd_run)
+
+    p = sub.add_parser("router", help="run a Zenoh router (plain Python) until SIGINT/SIGTERM",
+                       description="Run a Zenoh router until SIGINT or SIGTERM (then exit 0). Coordinators and "
+                                   "agents of any number of runs connect to it.")
+    p.add_argument("--listen", action="append", metavar="ENDPOINT",
+                   help=f"endpoint to listen on (repeatable; default {DEFAULT_ROUTER_LISTEN})")
+    p.add_argument("--connect", action="append", metavar="ENDPOINT",
+                   help="another router to link with (repeatable; multi-host setups)")
+    p.add_argument("--lease-ms", type=int, default=DEFAULT_LEASE_MS, metavar="N",
+                   help=f"Zenoh link lease in ms (default {DEFAULT_LEASE_MS})")
+    p.add_argument("--quiet", action="store_true", help="do not print the listening line")
+    p.set_defaults(handler=cmd_router)
+
+    p = sub.add_parser(
+        "coordinator", help="run the coordinator of a distributed run (ground truth, kinematics)",
+        description="Wait until every agent of SPEC is up (liveliness), run the ticks, write DIR/summary.json "
+                    "(backend \"zenoh\") and DIR/trajectory.npz, exit 0. Exit 3 naming the agent and the tick "
+                    "when an agent is lost and on_agent_loss = \"abort\"; with \"freeze\" the run goes on with "
+                    "that agent frozen. Exit 4 when agents do not come up or a tick times out.",
+        epilog=_EPILOG_PIECES)
+    p.add_argument("spec", metavar="SPEC", help="formation spec file (.toml)")
+    p.add_argument("--out", required=True, metavar="DIR", help="output directory (created if missing)")
+    add_session_flags(p)
+    p.add_argument("--mode", choices=("lockstep", "realtime"), help="timing mode (default: the spec's run.mode)")
+    add_record_flags(p)
+    p.add_argument("--wait-agents", type=float, default=60.0, metavar="SECONDS",
+                   help="how long to wait for every agent before tick 0 (default 60)")
+    p.add_argument("--tick-timeout", type=float, default=30.0, metavar="SECONDS",
+                   help="lockstep: give up when a tick's commands are not all in after this long (default 30)")
+    p.add_argument("--stride", type=int, default=1, metavar="N",
+                   help="keep every N-th tick in trajectory.npz (default 1; the last state is always kept)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar and no summary table")
+    p.set_defaults(handler=cmd_coordinator)
+
+
+def _positive(value: float, flag: str) -> None:
+    if not value > 0:
+        raise UsageError(f"{flag}: expected a number > 0, got {value:g}")
+
+
+def cmd_router(args: argparse.Namespace) -> int:
+    from coordinator.router import run_router
+    from transport.session import router_options
+
+    return run_router(router_options(args.listen, args.lease_ms, args.connect), quiet=args.quiet)
+
+
+def cmd_coordinator(args: argparse.Namespace) -> int:
+    from formation.commands import load_and_analyse, positive_int
+    from formation.outputs import prepare_out_dir
+    from transport.keys import KeySpace
+    from transport.session import client_options
+
+    _positive(args.wait_agents, "--wait-agents")
+    _positive(args.tick_timeout, "--tick-timeout")
+    positive_int(args.stride, "--stride")
+    keys = KeySpace(check_run_id(args.run_id))
+    options = client_options(args.connect, args.listen, args.lease_ms, args.connect_timeout)
+    spec, analysis = load_and_analyse(args.spec)
+    out = prepare_out_dir(args.out)
+    from coordinator.world import CoordinatorConfig, run_coordinator
+
+    config = CoordinatorConfig(
+        keys=keys, mode=args.mode or spec.run.mode, out_dir=out, record=not args.no_record,
+        recording_id=recording_id_for(args), live_url=args.live_url, wait_agents_s=args.wait_agents,
+        tick_timeout_s=args.tick_timeout,
+        quiet=args.quiet, stride=args.stride,
+    )
+    return run_coordinator(analysis, config, options)
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from coordinator.launcher import Launcher, check_port, merge_parts, new_run_id, spawn_live_viewer
+    from formation.commands import load_and_analyse
+    from formation.outputs import prepare_out_dir
+    from transport.session import check_endpoint, check_lease
+
+    run_id = check_run_id(args.run_id) if args.run_id else new_run_id()
+    if args.connect:
+        check_endpoint(args.connect, "--connect")
+    check_port(args.port)
+    check_lease(args.lease_ms)
+    _positive(args.wait_agents, "--wait-agents")
+    spec, _analysis = load_and_analyse(args.spec)  # every spec error before any process starts
+    out = prepare_out_dir(args.out)
+    record = not args.no_record
+    if args.spawn and not record:
+        raise UsageError("--spawn: needs recording (drop --no-record)")
+    import uuid
+
+    live_url = spawn_live_viewer() if args.spawn else None
+    launcher = Launcher(
+        spec_path=str(Path(args.spec)), out_dir=out, run_id=run_id, mode=args.mode or spec.run.mode,
+        connect=args.connect, port=args.port, record=record, recording_id=str(uuid.uuid4()) if record else None,
+        quiet=args.quiet, wait_agents_s=args.wait_agents, lease_ms=args.lease_ms, agent_ids=spec.ids,
+        live_url=live_url,
+    )
+    code = launcher.run()
+    if record:
+        try:
+            merge_parts(out, args.keep_parts)
+        except FormationError as err:  # the parts are kept; the run's exit code stands
+            print(f"formation run: could not merge the recording parts: {err}", file=sys.stderr)
+    return code

@@ -1,0 +1,301 @@
+"""``formation run``: start a router, the coordinator and one process per agent, and clean up.
+
+The children are exactly the public commands (``formation router``, ``formation coordinator
+SPEC ...``, ``formation agent SPEC --id N ...``) started with :mod:`subprocess` (never a fork of
+a process holding a Zenoh session), so what runs here is what runs in containers.
+
+Process handling:
+
+* every child gets its own process group, so a terminal's Ctrl-C reaches only the launcher,
+  which then shuts the run down in order: SIGINT to the coordinator (it stops at the current
+  tick, tells the agents, writes the outputs so far and exits 130), then the agents, the router
+  last. A second Ctrl-C kills everything at once;
+* every child is also asked (``PR_SET_PDEATHSIG``) to receive SIGTERM if the launcher dies, so
+  not even a SIGKILLed launcher leaves processes behind;
+* whatever happens, each child is waited for, then terminated, then killed, and reaped.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import signal
+import socket
+import subprocess
+import sys
+import time
+import uuid
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from formation.errors import RunError, UsageError
+from formation.outputs import read_summary
+
+#: After the coordinator exits, how long agents get to leave on their own (s; they linger <= 3 s).
+AGENT_EXIT_S = 4.0
+#: After SIGTERM, how long before SIGKILL (s).
+TERM_GRACE_S = 3.0
+#: After an interrupt is forwarded, how long the coordinator gets to write its outputs (s).
+INTERRUPT_GRACE_S = 15.0
+
+
+def free_port(host: str = "127.0.0.1", low: int | None = None, high: int | None = None) -> int:
+    """A TCP port on ``host`` that nobody listens on now (random in ``[low, high]`` if given)."""
+    import random
+
+    for _ in range(200):
+        port = 0 if low is None or high is None else random.randint(low, high)
+        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+            try:
+                s.bind((host, port))
+            except OSError:
+                continue
+            return int(s.getsockname()[1])
+    raise RunError(f"no free TCP port on {host} in [{low}, {high}]")
+
+
+def _set_pdeathsig() -> None:  # runs in the child between fork and exec
+    try:
+        libc = ctypes.CDLL("libc.so.6", use_errno=True)
+        libc.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except OSError:
+        pass
+
+
+def formation_command(*args: str) -> list[str]:
+    """``formation ARGS`` run with this interpreter (the same installation as the launcher)."""
+    return [sys.executable, "-m", "formation", *args]
+
+
+@dataclass
+class Child:
+    """A started child process and its role (``router``, ``coordinator``, ``agent-3``)."""
+
+    role: str
+    proc: subprocess.Popen[bytes]
+
+    @property
+    def pid(self) -> int:
+        return self.proc.pid
+
+    def alive(self) -> bool:
+        return self.proc.poll() is None
+
+    def stopped(self) -> bool:
+        """Whether the child is stopped (SIGSTOP): it cannot leave on its own."""
+        try:
+            stat = Path(f"/proc/{self.pid}/stat").read_text()
+        except OSError:
+            return False
+        return stat[stat.rfind(")") + 2:].startswith(("T", "t"))
+
+    def signal(self, signum: int) -> None:
+        if self.alive():
+            with contextlib.suppress(ProcessLookupError):
+                self.proc.send_signal(signum)
+
+
+@dataclass
+class Launcher:
+    """Starts and supervises the processes of one ``formation run``."""
+
+    spec_path: str
+    out_dir: Path
+    run_id: str
+    mode: str
+    connect: str | None = None
+    port: int | None = None
+    record: bool = True
+    recording_id: str | None = None
+    quiet: bool = False
+    wait_agents_s: float = 60.0
+    lease_ms: int = 1000
+    live_url: str | None = None
+    agent_ids: tuple[int, ...] = ()
+    children: list[Child] = field(default_factory=list)
+    interrupts: int = 0
+    router: Child | None = None
+    failed: bool = False
+    last_signal: int = signal.SIGINT
+
+    def _start(self, role: str, args: list[str], stderr: int | None = None) -> Child:
+        proc = subprocess.Popen(formation_command(*args), stdin=subprocess.DEVNULL, stderr=stderr, process_group=0,
+                                preexec_fn=_set_pdeathsig)
+        child = Child(role, proc)
+        self.children.append(child)
+        return child
+
+    def _on_signal(self, signum: int, _frame: Any) -> None:
+        self.interrupts += 1
+        self.last_signal = signum
+
+    # ------------------------------------------------------------------ starting
+
+    def _start_router(self) -> str:
+        """Start ``formation router`` on loopback; returns the endpoint the others connect to.
+
+        The others are started right away (in parallel with the router's start-up): they keep
+        trying to connect until it listens.
+        """
+        port = self.port if self.port is not None else free_port()
+        endpoint = f"tcp/127.0.0.1:{port}"
+        self.router = self._start("router", ["router", "--listen", endpoint, "--lease-ms", str(self.lease_ms),
+                                             "--quiet"], stderr=subprocess.PIPE)
+        return endpoint
+
+    def _piece_args(self, endpoint: str) -> list[str]:
+        args = ["--connect", endpoint, "--run-id", self.run_id, "--lease-ms", str(self.lease_ms)]
+        if self.record and self.recording_id:
+            args += ["--recording-id", self.recording_id]
+            if self.live_url:
+                args += ["--live-url", self.live_url]
+        else:
+            args.append("--no-record")
+        return args
+
+    # ------------------------------------------------------------------ running
+
+    def run(self) -> int:
+        """Run the whole thing; returns the coordinator's exit code (130 after an interrupt)."""
+        previous = {s: signal.signal(s, self._on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+        try:
+            endpoint = self.connect if self.connect else self._start_router()
+            common = self._piece_args(endpoint)
+            coordinator_args = ["coordinator", self.spec_path, "--out", str(self.out_dir), "--mode", self.mode,
+                                "--wait-agents", f"{self.wait_agents_s:g}", *common]
+            if self.quiet:
+                coordinator_args.append("--quiet")
+            coordinator = self._start("coordinator", coordinator_args)
+            for agent_id in self.agent_ids:
+                self._start(f"agent-{agent_id}", ["agent", self.spec_path, "--id", str(agent_id),
+                                                  "--out", str(self.out_dir), *common])
+            return self._supervise(coordinator)
+        except KeyboardInterrupt:
+            return 128 + self.last_signal
+        except BaseException:
+            self.failed = True
+            raise
+        finally:
+            self._cleanup()
+            for s, h in previous.items():
+                signal.signal(s, h)
+
+    def _supervise(self, coordinator: Child) -> int:
+        forwarded_at: float | None = None
+        while coordinator.alive():
+            if self.router is not None and not self.router.alive():
+                self.failed = True
+                raise RunError(f"the local router exited: {_last_line(self.router.proc)}")
+            if self.interrupts >= 2:
+                _kill_all(self.children)
+                break
+            if self.interrupts == 1 and forwarded_at is None:
+                coordinator.signal(signal.SIGINT)
+                forwarded_at = time.monotonic()
+            if forwarded_at is not None and time.monotonic() - forwarded_at > INTERRUPT_GRACE_S:
+                break
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                coordinator.proc.wait(0.05)
+        if self.interrupts:
+            return 128 + self.last_signal
+        code = coordinator.proc.returncode
+        return code if code is not None and code >= 0 else 128 - (code or 0)
+
+    def _cleanup(self) -> None:
+        agents = [c for c in self.children if c.role.startswith("agent")]
+        coordinator = [c for c in self.children if c.role == "coordinator"]
+        routers = [c for c in self.children if c.role == "router"]
+        if self.failed:  # something broke: no orderly shutdown, SIGTERM everyone now
+            _stop(self.children, grace=0.0)
+            return
+        _stop(coordinator, grace=0.0 if self.interrupts >= 2 else 2.0, first=signal.SIGINT)
+        _stop(agents, grace=0.0 if self.interrupts >= 2 else AGENT_EXIT_S)
+        _stop(routers, grace=0.0)
+
+
+def _last_line(proc: subprocess.Popen[bytes]) -> str:
+    """The last line a finished child wrote on its (piped) stderr, without the CLI prefix."""
+    data = proc.stderr.read() if proc.stderr is not None else b""
+    lines = [ln.strip() for ln in data.decode(errors="replace").splitlines() if ln.strip()]
+    line = lines[-1] if lines else f"exit code {proc.returncode}"
+    return line.removeprefix("formation: error: ")
+
+
+def _stop(children: list[Child], grace: float = 0.0, first: int = signal.SIGTERM) -> None:
+    """Wait up to ``grace`` s for ``children`` to exit, then signal ``first``, SIGTERM, SIGKILL; reap."""
+    for c in children:
+        if c.alive() and c.stopped():  # frozen: no point waiting for it
+            c.signal(signal.SIGTERM)
+            c.signal(signal.SIGCONT)
+    deadline = time.monotonic() + grace
+    for c in children:
+        with contextlib.suppress(subprocess.TimeoutExpired):
+            c.proc.wait(max(0.0, deadline - time.monotonic()))
+    for signum in dict.fromkeys((first, signal.SIGTERM)):
+        for c in children:
+            c.signal(signum)
+            if signum == signal.SIGTERM:
+                c.signal(signal.SIGCONT)  # a stopped (SIGSTOP) child handles SIGTERM only once resumed
+        deadline = time.monotonic() + TERM_GRACE_S
+        for c in children:
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                c.proc.wait(max(0.0, deadline - time.monotonic()))
+    _kill_all(children)
+
+
+def _kill_all(children: list[Child]) -> None:
+    for c in children:
+        c.signal(signal.SIGKILL)
+    for c in children:
+        c.proc.wait()
+        if c.proc.stderr is not None:
+            c.proc.stderr.close()
+
+
+def new_run_id() -> str:
+    """A fresh random run id (12 hex digits)."""
+    return uuid.uuid4().hex[:12]
+
+
+def recording_parts(out_dir: Path) -> list[Path]:
+    """The recording parts of the run in ``out_dir``: those listed in ``summary.json`` when it
+    exists (the coordinator collects the agents' paths), else every ``parts/*.rrd``."""
+    try:
+        listed = read_summary(out_dir).get("recording_parts")
+    except (OSError, ValueError):
+        listed = None
+    if listed:
+        return [p for p in (Path(x) for x in listed) if p.is_file()]
+    return sorted((out_dir / "parts").glob("*.rrd"))
+
+
+def merge_parts(out_dir: Path, keep_parts: bool) -> Path | None:
+    """Merge the run's recording parts into ``DIR/recording.rrd``; None when there is nothing to merge."""
+    try:
+        from recording.merge import merge_recordings
+    except ModuleNotFoundError as err:
+        if err.name not in ("recording.merge", "recording"):
+            raise
+        return None
+    parts = recording_parts(out_dir)
+    if not parts:
+        return None
+    return merge_recordings(parts, out_dir / "recording.rrd", keep_parts=keep_parts)
+
+
+def spawn_live_viewer() -> str | None:
+    """Start a native Rerun viewer for live data (left open after the run); its gRPC URL, or None."""
+    try:
+        from recording.viewer import spawn_live_viewer as spawn
+    except ModuleNotFoundError as err:
+        if err.name not in ("recording.viewer", "recording"):
+            raise
+        return None
+    _proc, url = spawn(free_port())
+    return url
+
+
+def check_port(port: int | None) -> None:
+    if port is not None and not 1 <= port <= 65535:
+        raise UsageError(f"--port: expected a TCP port in [1, 65535], got {port}")

@@ -1,0 +1,645 @@
+"""The coordinator process: owner of the world-frame ground truth.
+
+It knows every agent's true position and true frame. Each tick it puts agent ``i``'s position
+on ``truth/<i>``, collects the agents' local-frame commands and steps the kinematics with
+:func:`formation.kinematics.integrate` on the stacked commands (the same call as the reference
+simulator, so a lockstep run reproduces ``formation simulate`` to rounding).
+
+Timing modes:
+
+* ``lockstep``: tick ``k + 1`` starts when the command of every (non-frozen) agent for tick
+  ``k`` is in. Deterministic.
+* ``realtime``: the coordinator integrates every ``dt`` of wall-clock time with the latest
+  command of each agent (zero before the first one) and publishes the new truth; the agents run
+  their own loops.
+
+Agents are watched through their liveliness tokens: all of them must be up before tick 0; one
+that disappears later aborts the run (exit 3) or is frozen in place (``on_agent_loss``).
+Outputs (``trajectory.npz``, ``summary.json``) are written at the end, also after an abort or
+an interrupt; ``trajectory.npz`` is additionally checkpointed every :data:`CHECKPOINT_S`.
+"""
+
+from __future__ import annotations
+
+import os
+import queue
+import signal
+import socket
+import sys
+import time
+import traceback
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from coordinator.summary import agent_key, process_table, realtime_tables
+from formation.analysis import Analysis
+from formation.errors import AgentLostError, RunError
+from formation.kinematics import integrate
+from formation.metrics import distance_errors, summarise
+from formation.outputs import SUMMARY, write_summary, write_trajectory
+from formation.spec import Mode
+from transport import codec
+from transport.keys import KeySpace
+from transport.liveliness import declare_token, watch_tokens
+from transport.wakeup import SIGNAL_EVENT, StampedReceiver, Waker
+
+if TYPE_CHECKING:
+    import zenoh
+
+FloatArray = NDArray[np.float64]
+
+#: Capacity of the command channel (a full channel would block Zenoh's threads).
+CHANNEL_CAPACITY = 8192
+
+#: Lockstep: re-put the truth of agents whose command is missing after this long (s).
+RESEND_AFTER_S = 1.0
+#: Seconds between checkpoints of trajectory.npz during a run.
+CHECKPOINT_S = 2.0
+#: How long the coordinator waits for the agents' end-of-run reports (s).
+REPORT_WAIT_S = 3.0
+#: Re-send the end message to agents that have not reported after this long (s).
+REPORT_RESEND_S = 0.5
+#: A state beyond this (m) is treated as diverged (the wire format rejects larger values).
+STATE_LIMIT = codec.VALUE_LIMIT
+
+
+@dataclass
+class CoordinatorConfig:
+    """How the coordinator runs (built from the CLI by :mod:`coordinator.commands`)."""
+
+    keys: KeySpace
+    mode: Mode
+    out_dir: Path
+    record: bool = False
+    recording_id: str | None = None
+    live_url: str | None = None
+    wait_agents_s: float = 60.0
+    tick_timeout_s: float = 30.0
+    quiet: bool = False
+    stride: int = 1
+
+
+@dataclass
+class _Stop:
+    """Why the tick loop ended early."""
+
+    status: str  # "agent-lost", "interrupted", "error"
+    message: str
+    exit_code: int
+
+
+@dataclass
+class _Counters:
+    rejected: int = 0
+    ignored: int = 0
+    resends: int = 0
+    t_publish: float = 0.0
+    t_wait: float = 0.0
+    t_integrate: float = 0.0
+    t_record: float = 0.0
+    cpu_main: float = 0.0
+    command_latency_ms: list[float] = field(default_factory=list)
+    loop_jitter_ms: list[float] = field(default_factory=list)
+
+
+class Coordinator:
+    """One run's coordinator; :meth:`run` returns the exit code (raises on abort, after writing)."""
+
+    def __init__(self, analysis: Analysis, config: CoordinatorConfig) -> None:
+        self.analysis = analysis
+        self.model = analysis.model
+        self.spec = self.model.spec
+        self.config = config
+        self.keys = config.keys
+        self.mode = config.mode
+        self.ids = [int(i) for i in self.model.ids]
+        self.row = {agent_id: r for r, agent_id in enumerate(self.ids)}
+        self.command_rows = {self.keys.command(agent_id): r for r, agent_id in enumerate(self.ids)}
+        self.missing = 0  # lockstep: commands of the current tick still to come
+        self.waiting: set[int] = set()  # lockstep: rows from which nothing has arrived this tick
+        n, d = self.model.n, self.model.d
+        self.n, self.d = n, d
+        self.dt = self.spec.run.dt
+        self.T = self.spec.run.ticks
+        self.p: FloatArray = self.model.positions0.copy()
+        self.U: FloatArray = np.zeros((n, d))
+        self.have = np.zeros(n, dtype=bool)
+        self.cmd_tick = np.full(n, -1, dtype=np.int64)
+        self.frozen = np.zeros(n, dtype=bool)
+        self.lost_at: dict[int, int] = {}
+        self.alive: set[int] = set()
+        self.reports: dict[int, codec.Report] = {}
+        self.stale_commands: dict[int, int] = dict.fromkeys(self.ids, 0)
+        self.events: queue.SimpleQueue[tuple[Any, ...]] = queue.SimpleQueue()
+        self.counters = _Counters()
+        self.k = 0  # the tick being computed; ticks completed so far == k at the end
+        self.started = False
+        self.finishing = False
+        self.stop: _Stop | None = None
+        self.samples: list[FloatArray] = [self.p.copy()]
+        self.times: list[float] = [0.0]
+        self.recorder: Any = None
+        self.recording_part: str | None = None
+        self.next_checkpoint = 0.0
+        self.next_progress = 0.0
+        self.outputs_written = False
+        self.agent_counts: dict[int, tuple[int, int]] = {}  # agent -> (stale, lost) readings so far
+        self.last_latency_ms: dict[int, float] = {}
+
+    # ------------------------------------------------------------------ plumbing
+
+    def _setup(self, session: zenoh.Session) -> None:
+        """Declare everything. Commands arrive on a channel the main thread blocks on; rare
+        events (liveliness, reports, signals) are queued by callbacks that then wake it."""
+        import zenoh
+
+        k = self.keys
+        block = zenoh.CongestionControl.BLOCK
+        self.truth_pubs = [session.declare_publisher(k.truth(i), congestion_control=block)
+                           for i in self.ids]
+        self.control_pub = session.declare_publisher(k.control, congestion_control=block)
+        self.command_sub = session.declare_subscriber(k.all_commands, zenoh.handlers.FifoChannel(CHANNEL_CAPACITY))
+        self.wake_key = f"{k.prefix}/agent/_wake/command"  # matched by the command subscription
+        self.waker = Waker(session, self.wake_key, self.events).start()
+        session.declare_subscriber(k.all_reports, self._queue_report)
+        watch_tokens(session, k.alive_agents, self._queue_alive)
+        self.token = declare_token(session, k.alive_coordinator)
+
+    def _queue_report(self, sample: zenoh.Sample) -> None:  # a Zenoh thread
+        self.events.put(("report", str(sample.key_expr), sample.payload.to_bytes()))
+        self.waker.wake()
+
+    def _queue_alive(self, key: str, alive: bool) -> None:  # a Zenoh thread
+        self.events.put(("alive", key, alive))
+        self.waker.wake()
+
+    def _events(self) -> None:
+        """Handle the queued rare events (liveliness changes, reports, signals)."""
+        while True:
+            try:
+                item = self.events.get_nowait()
+            except queue.Empty:
+                return
+            kind = item[0]
+            if kind == "alive":
+                self._on_alive(item[1], item[2])
+            elif kind == "report":
+                self._on_report(item[1], item[2])
+            elif kind == SIGNAL_EVENT and self.stop is None:
+                name = signal.Signals(item[1]).name
+                self.stop = _Stop("interrupted", f"interrupted by {name} at tick {self.k}", 128 + int(item[1]))
+
+    def _receive(self, sample: zenoh.Sample) -> None:
+        """One sample of the command channel: a command, or the waker's heartbeat."""
+        key = str(sample.key_expr)
+        if key == self.wake_key:
+            self._events()
+        else:
+            self._on_command(key, sample.payload.to_bytes(), time.time())
+
+    def _on_command(self, key: str, data: bytes, received: float) -> None:
+        row = self.command_rows.get(key)
+        if row is None:  # not the key of an agent of this spec
+            self.counters.rejected += 1
+            return
+        agent = self.ids[row]
+        try:
+            cmd = codec.decode_command(data, self.d, agent)
+        except codec.MessageError:
+            self.counters.rejected += 1
+            return
+        if self.frozen[row] or not self.started:
+            self.counters.ignored += 1
+            return
+        if self.mode == "lockstep":
+            if cmd.tick == self.k and not self.have[row]:
+                self.U[row] = cmd.velocity
+                self.have[row] = True
+                self.missing -= 1
+                self.agent_counts[agent] = (cmd.stale, cmd.lost)
+            elif cmd.tick > self.k or cmd.tick < self.k - 1:
+                self.counters.rejected += 1
+            else:
+                self.counters.ignored += 1  # a duplicate after a re-sent truth
+        else:
+            if cmd.tick > self.k:
+                self.counters.rejected += 1
+            elif cmd.tick > self.cmd_tick[row]:
+                self.U[row] = cmd.velocity
+                self.cmd_tick[row] = cmd.tick
+                self.agent_counts[agent] = (cmd.stale, cmd.lost)
+                latency = 1e3 * (received - cmd.sent)
+                self.last_latency_ms[agent] = latency
+                if len(self.counters.command_latency_ms) < 100_000:
+                    self.counters.command_latency_ms.append(latency)
+            else:
+                self.counters.ignored += 1
+
+    def _on_report(self, key: str, data: bytes) -> None:
+        agent = self.keys.agent_of(key, "report")
+        if agent is None or agent not in self.row:
+            self.counters.rejected += 1
+            return
+        try:
+            self.reports[agent] = codec.decode_report(data, agent)
+        except codec.MessageError:
+            self.counters.rejected += 1
+
+    def _on_alive(self, key: str, alive: bool) -> None:
+        agent = self.keys.alive_agent_of(key)
+        if agent is None or agent not in self.row:
+            return
+        if alive:
+            if agent not in self.alive and not self.frozen[self.row[agent]]:
+                self.alive.add(agent)
+                self._event(f"agent {agent} joined")
+            return
+        self.alive.discard(agent)
+        if (self.started and not self.finishing and self.stop is None and not self.frozen[self.row[agent]]
+                and agent not in self.reports):
+            self._agent_lost(agent)
+
+    def _agent_lost(self, agent: int) -> None:
+        row = self.row[agent]
+        policy = self.spec.run.on_agent_loss
+        message = f"agent {agent} lost at tick {self.k} (on_agent_loss = {policy!r})"
+        self._event(message, "ERROR" if policy == "abort" else "WARN")
+        if policy == "abort":
+            self.stop = _Stop("agent-lost", message, AgentLostError.exit_code)
+            return
+        self.frozen[row] = True
+        self.lost_at[agent] = self.k
+        self.U[row] = 0.0
+        if not self.have[row]:
+            self.have[row] = True
+            self.missing -= 1
+        self.waiting.discard(row)
+        self.control_pub.put(codec.encode(codec.Control("lost", self.k, (agent,), "process lost")))
+        print(f"formation coordinator: {message}; frozen in place", file=sys.stderr)
+
+    # ------------------------------------------------------------------ run
+
+    def run(self, session: zenoh.Session) -> int:
+        """Wait for the agents, run every tick, write the outputs; returns the exit code."""
+        self._setup(session)
+        try:
+            return self._run()
+        finally:
+            # once the outputs are written a stop signal (e.g. Compose stopping the stack because an
+            # agent left first) must not turn a finished run into a killed process
+            self.waker.close(ignore_signals=self.outputs_written)
+
+    def _run(self) -> int:
+        self._wait_for_agents()
+        if self.stop is not None:  # interrupted before tick 0: nothing was produced
+            print(f"formation: {self.stop.message}; no outputs written", file=sys.stderr)
+            return self.stop.exit_code
+        (self.config.out_dir / SUMMARY).unlink(missing_ok=True)  # a stale summary of an earlier run
+        self._open_recorder()
+        from formation.progress import TickProgress
+
+        label = f"{self.mode} {self.spec.name} ({self.n} agents)"
+        t_start = time.perf_counter()
+        cpu_start = time.thread_time()
+        with TickProgress(self.T, enabled=not self.config.quiet, label=label) as bar:
+            self.bar = bar
+            self.started = True
+            try:
+                if self.mode == "lockstep":
+                    self._lockstep()
+                else:
+                    self._realtime()
+            except RunError as err:
+                self.stop = _Stop("error", str(err), err.exit_code)
+        wall = time.perf_counter() - t_start
+        self.counters.cpu_main = time.thread_time() - cpu_start
+        return self._finish(wall)
+
+    def _wait_for_agents(self) -> None:
+        deadline = time.perf_counter() + self.config.wait_agents_s
+        recv = self.command_sub.recv
+        self._events()
+        while len(self.alive) < self.n and self.stop is None:
+            if time.perf_counter() > deadline:
+                missing = sorted(set(self.ids) - self.alive)
+                raise RunError(
+                    f"agents {', '.join(map(str, missing))} of run {self.keys.run_id!r} not up within "
+                    f"{self.config.wait_agents_s:g} s (started with the same --run-id and router?)")
+            self._receive(recv())
+
+    def _publish_truth(self, k: int, positions: FloatArray, rows: Any = None) -> None:
+        """Put tick ``k``'s true positions (n, d) to every live agent (``rows``: only those)."""
+        t0 = time.perf_counter()
+        values = positions.tolist()
+        lost = sorted(self.lost_at)
+        now = time.time()
+        mode = self.mode
+        payload = codec.truth_payload
+        for r in range(self.n) if rows is None else rows:
+            if not self.frozen[r]:
+                self.truth_pubs[r].put(payload(k, self.ids[r], values[r], now, lost, mode))
+        self.counters.t_publish += time.perf_counter() - t0
+
+    def _advance(self, k: int) -> FloatArray:
+        """The true state after tick ``k``: ``integrate`` on the stacked local commands."""
+        t0 = time.perf_counter()
+        frozen = self.frozen if self.lost_at else None
+        p_next = integrate(self.p, self.U, self.model.frames, self.dt, self.spec.control.max_speed, frozen)
+        if not np.abs(p_next).max() <= STATE_LIMIT:  # also catches NaN
+            raise RunError(f"the formation diverged at tick {k} (|p| > {STATE_LIMIT:g} m); is dt too large?")
+        self.counters.t_integrate += time.perf_counter() - t0
+        return p_next
+
+    def _step(self, k: int, p_next: FloatArray) -> None:
+        """Bookkeeping of tick ``k`` -> ``k + 1``: keep the sample, record, progress, checkpoint."""
+        t1 = time.perf_counter()
+        if self.recorder is not None:
+            wall = time.time() if self.mode == "realtime" else None
+            self._record(k, self.p, (p_next - self.p) / self.dt, wall)
+            if k % self.progress_every == 0:
+                self._record_agent_stats(k)
+        self.p = p_next
+        self.k = k + 1
+        if self.k % self.config.stride == 0 or self.k == self.T:
+            self.samples.append(self.p)  # a fresh array from integrate (never modified in place)
+            self.times.append(self.k * self.dt)
+        now = time.perf_counter()
+        if now >= self.next_progress or self.k == self.T:  # at most 10 updates a second
+            self.next_progress = now + 0.1
+            if self.bar.enabled:
+                self.bar.update(self.k, float(np.max(np.abs(distance_errors(self.model, self.p)))))
+        if now >= self.next_checkpoint:
+            self._write_trajectory()
+            self.next_checkpoint = time.perf_counter() + CHECKPOINT_S
+        self.counters.t_record += time.perf_counter() - t1
+
+    @property
+    def progress_every(self) -> int:
+        return max(1, self.T // 200)
+
+    def _lockstep(self) -> None:
+        recv = self.command_sub.recv
+        wake_key = self.wake_key
+        self.next_checkpoint = time.perf_counter() + CHECKPOINT_S
+        c = self.counters
+        self._publish_truth(0, self.p)
+        rows = self.command_rows
+        pending: list[tuple[str, bytes]] = []
+        for k in range(self.T):
+            self.k = k
+            self.have[:] = self.frozen
+            self.missing = self.n - len(self.lost_at)
+            self.waiting = {r for r in range(self.n) if not self.frozen[r]}
+            t0 = time.perf_counter()
+            last_put = t0
+            while self.missing and self.stop is None:
+                sample = recv()
+                key = str(sample.key_expr)
+                if key != wake_key:
+                    # collect; decode once every live agent has sent something (less work per wake-up)
+                    pending.append((key, sample.payload.to_bytes()))
+                    self.waiting.discard(rows.get(key, -1))
+                    if not self.waiting:
+                        self._decode_pending(pending)
+                    continue
+                self._events()
+                if not self.waiting:  # a lost agent may have been the last one waited for
+                    self._decode_pending(pending)
+                now = time.perf_counter()
+                if now - t0 > self.config.tick_timeout_s:
+                    missing = [self.ids[r] for r in np.flatnonzero(~self.have)]
+                    raise RunError(f"tick {k}: no command from agent(s) {', '.join(map(str, missing))} within "
+                                   f"{self.config.tick_timeout_s:g} s")
+                if now - last_put > RESEND_AFTER_S:
+                    self._resend_missing(k)
+                    last_put = now
+            c.t_wait += time.perf_counter() - t0
+            if self.stop is not None:
+                return
+            p_next = self._advance(k)
+            if k + 1 < self.T:
+                self._publish_truth(k + 1, p_next)  # first: the agents work while we do the bookkeeping
+            self._step(k, p_next)
+
+    def _decode_pending(self, pending: list[tuple[str, bytes]]) -> None:
+        """Lockstep: decode the collected command payloads; wait again for rows still without one."""
+        for key, data in pending:
+            self._on_command(key, data, 0.0)
+        pending.clear()
+        self.waiting = {r for r in range(self.n) if not self.have[r]}
+
+    def _resend_missing(self, k: int) -> None:
+        rows = [int(r) for r in np.flatnonzero(~self.have)]
+        self._publish_truth(k, self.p, rows)
+        self.counters.resends += len(rows)
+
+    def _realtime(self) -> None:
+        receiver = StampedReceiver(self.command_sub, self.wake_key)
+        self.next_checkpoint = time.perf_counter() + CHECKPOINT_S
+        t0 = time.perf_counter()
+        c = self.counters
+        self._publish_truth(0, self.p)
+        for k in range(self.T):
+            self.k = k
+            deadline = t0 + (k + 1) * self.dt
+            left = deadline - time.perf_counter()
+            if left > 0:
+                time.sleep(left)
+            for key, data, received in receiver.drain():
+                self._on_command(key, data, received)
+            self._events()
+            if self.stop is not None:
+                return
+            late = time.perf_counter() - deadline
+            if len(c.loop_jitter_ms) < 100_000:
+                c.loop_jitter_ms.append(1e3 * late)
+            for r, agent in enumerate(self.ids):
+                if not self.frozen[r] and self.cmd_tick[r] < k:
+                    self.stale_commands[agent] += 1
+            p_next = self._advance(k)
+            if k + 1 < self.T:
+                self._publish_truth(k + 1, p_next)
+            self._step(k, p_next)
+
+    # ------------------------------------------------------------------ end of run
+
+    def _collect_reports(self, op: str, reason: str) -> None:
+        """Tell the agents the run is over and wait (bounded) for their reports."""
+        msg = codec.encode(codec.Control(op, self.k, (), reason))
+        deadline = time.perf_counter() + REPORT_WAIT_S
+        resend = 0.0
+        while time.perf_counter() < deadline:
+            now = time.perf_counter()
+            if now >= resend:
+                self.control_pub.put(msg)
+                resend = now + REPORT_RESEND_S
+            while True:
+                try:
+                    item = self.events.get_nowait()
+                except queue.Empty:
+                    break
+                if item[0] == SIGNAL_EVENT:
+                    return  # (another) interrupt: stop waiting, write what we have
+                if item[0] == "alive":
+                    self._on_alive(item[1], item[2])
+                elif item[0] == "report":
+                    self._on_report(item[1], item[2])
+            if not self.alive - set(self.reports):
+                return
+            time.sleep(0.01)
+
+    def _finish(self, wall: float) -> int:
+        self.finishing = True
+        stop = self.stop
+        completed = stop is None and self.k == self.T
+        if self.times[-1] != self.k * self.dt:  # an early stop: keep the last state
+            self.samples.append(self.p.copy())
+            self.times.append(self.k * self.dt)
+        reason = "run complete" if stop is None else stop.message
+        self._collect_reports("end" if completed else "abort", reason)
+        if self.recorder is not None:
+            self._record(self.k, self.p, np.zeros_like(self.p), time.time() if self.mode == "realtime" else None)
+            self._event(f"run end: {reason}")
+        self._close_recorder()
+        summary = self._summary(wall, completed, stop)
+        out = self.config.out_dir
+        self._write_trajectory()
+        write_summary(out, summary)
+        self.outputs_written = True
+        for signum in (signal.SIGINT, signal.SIGTERM):  # from here on the result stands
+            signal.signal(signum, signal.SIG_IGN)
+        if not self.config.quiet:
+            from formation.commands import print_summary
+
+            print_summary(summary, out)
+        if stop is None:
+            return 0
+        if stop.status == "agent-lost":
+            raise AgentLostError(stop.message)
+        if stop.status == "interrupted":
+            print(f"formation: {stop.message}; outputs written to {out}", file=sys.stderr)
+            return stop.exit_code
+        raise RunError(stop.message)
+
+    def _write_trajectory(self) -> None:
+        t = np.array(self.times)
+        p = np.array(self.samples)
+        if t[-1] != self.k * self.dt:
+            t = np.append(t, self.k * self.dt)
+            p = np.concatenate([p, self.p[None]], axis=0)
+        write_trajectory(self.config.out_dir, t, p, self.model.ids)
+
+    def _summary(self, wall: float, completed: bool, stop: _Stop | None) -> dict[str, Any]:
+        a = self.analysis
+        t = np.array(self.times)
+        traj = np.array(self.samples)
+        summary = summarise(
+            self.model, a.target, t, traj, backend="zenoh", predicted_rate=a.rates.continuous,
+            predicted_rate_discrete=a.rates.discrete, reflected=a.reflected, wall_time_s=wall, ticks=self.k,
+        )
+        c = self.counters
+        reports = self.reports
+        ticks = max(self.k, 1)
+        summary.update({
+            "mode": self.mode,
+            "run_id": self.keys.run_id,
+            "completed": completed,
+            "status": "completed" if stop is None else stop.status,
+            "error": None if stop is None else stop.message,
+            "on_agent_loss": self.spec.run.on_agent_loss,
+            "lost_agents": {str(i): k for i, k in sorted(self.lost_at.items())},
+            "lost_readings": {str(i): (reports[i].lost_readings if i in reports else None) for i in self.ids},
+            "rejected_messages": {"coordinator": c.rejected,
+                                  **{agent_key(i): (reports[i].rejected if i in reports else None) for i in self.ids}},
+            "processes": process_table(self.ids, reports, {"pid": os.getpid(), "ppid": os.getppid(),
+                                                           "host": socket.gethostname()}),
+            "truth_resends": c.resends,
+            "ignored_messages": c.ignored,
+            "query_retries": {str(i): (reports[i].stats.get("retries") if i in reports else None) for i in self.ids},
+            "profile_us_per_tick": {
+                "coordinator": {
+                    "publish_truth": 1e6 * c.t_publish / ticks,
+                    "wait_commands": 1e6 * c.t_wait / ticks,
+                    "integrate": 1e6 * c.t_integrate / ticks,
+                    "record_and_checkpoint": 1e6 * c.t_record / ticks,
+                    "cpu_main_thread": 1e6 * c.cpu_main / ticks,
+                },
+                **{agent_key(i): reports[i].stats.get("profile_us_per_tick") for i in self.ids if i in reports},
+            },
+            "recording_parts": [x for x in [self.recording_part] + [reports[i].part for i in self.ids if i in reports]
+                                if x],
+        })
+        if self.mode == "realtime":
+            summary.update(realtime_tables(self.ids, reports, c.command_latency_ms, c.loop_jitter_ms,
+                                           self.stale_commands))
+        return summary
+
+    # ------------------------------------------------------------------ recording
+
+    def _open_recorder(self) -> None:
+        c = self.config
+        if not c.record or c.recording_id is None:
+            return
+        try:
+            from recording.world import WorldRecorder
+        except ModuleNotFoundError as err:
+            if err.name not in ("recording.world", "recording"):
+                raise
+            return
+        if c.live_url:
+            self.recorder = WorldRecorder(self.spec, self.analysis, c.out_dir, c.recording_id, self.mode,
+                                          live_url=c.live_url)
+        else:
+            self.recorder = WorldRecorder(self.spec, self.analysis, c.out_dir, c.recording_id, self.mode)
+        self._event(f"run id {self.keys.run_id}, coordinator pid {os.getpid()}")
+        for agent in sorted(self.alive):
+            self._event(f"agent {agent} joined")
+
+    def _event(self, text: str, level: str = "INFO") -> None:
+        rec = self.recorder
+        if rec is None:
+            return
+        try:
+            rec.event(text, level)
+        except Exception:
+            self._recording_failed()
+
+    def _record(self, k: int, p: FloatArray, v: FloatArray, wall: float | None) -> None:
+        try:
+            self.recorder.tick(k, k * self.dt, p, v, wall)
+        except Exception:
+            self._recording_failed()
+
+    def _record_agent_stats(self, k: int) -> None:
+        try:
+            for agent, (stale, lost) in self.agent_counts.items():
+                self.recorder.agent_stats(agent, self.last_latency_ms.get(agent), stale, lost, k, k * self.dt)
+        except Exception:
+            self._recording_failed()
+
+    def _recording_failed(self) -> None:
+        traceback.print_exc()
+        print("formation coordinator: recording disabled after the error above", file=sys.stderr)
+        self.recorder = None
+
+    def _close_recorder(self) -> None:
+        rec, self.recorder = self.recorder, None
+        if rec is None:
+            return
+        try:
+            part = rec.close()
+            self.recording_part = None if part is None else str(part)
+        except Exception:
+            traceback.print_exc()
+
+
+def run_coordinator(analysis: Analysis, config: CoordinatorConfig, session_options: Any) -> int:
+    """Open the session, run, always close the session; returns the exit code."""
+    from transport.session import open_session
+
+    with open_session(session_options) as session:
+        return Coordinator(analysis, config).run(session)

@@ -1,0 +1,215 @@
+"""Helpers of the distributed tests: real processes on loopback (ports 17400-17999), no mocks.
+
+Expected trajectories come from the reference simulator (:func:`formation.reference.simulate`),
+an independent, vectorised implementation of the same discrete-time semantics.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import random
+import signal
+import socket
+import subprocess
+import sys
+import time
+import uuid
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from formation.model import compile_model
+from formation.reference import Trajectory, simulate
+from formation.spec import load_spec
+from tests.conftest import spec_dict
+from tests.tomlwriter import dumps
+
+PORT_RANGE = (17400, 17999)
+
+
+def free_port() -> int:
+    """A free loopback TCP port in this helper's range."""
+    for _ in range(500):
+        port = random.randint(*PORT_RANGE)
+        with socket.socket() as s:
+            try:
+                s.bind(("127.0.0.1", port))
+            except OSError:
+                continue
+            return port
+    raise RuntimeError("no free port in 17400-17999")
+
+
+def new_run_id(tag: str) -> str:
+    return f"t-{tag}-{uuid.uuid4().hex[:8]}"
+
+
+def formation(*args: str) -> list[str]:
+    """The ``formation`` command line with this interpreter."""
+    return [sys.executable, "-m", "formation", *args]
+
+
+def write_spec(tmp: Path, base: str, ticks: int, name: str = "spec", **sections: Any) -> Path:
+    """Copy of ``specs/<base>.toml`` with ``ticks`` periods and some sections replaced or merged."""
+    doc = spec_dict(base)
+    doc["run"]["duration"] = ticks * doc["run"]["dt"]
+    for key, value in sections.items():
+        if key == "agents":
+            for a in doc["agents"]:
+                a.update(value.get(a["id"], {}))
+        elif isinstance(doc.get(key), dict):
+            doc[key].update(value)
+        else:
+            doc[key] = value
+    path = tmp / f"{name}.toml"
+    path.write_text(dumps(doc))
+    return path
+
+
+def reference(spec_path: Path) -> Trajectory:
+    """The reference simulator's trajectory of the spec file."""
+    return simulate(compile_model(load_spec(spec_path)))
+
+
+def trajectory(out: Path) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.int64]]:
+    with np.load(out / "trajectory.npz") as f:
+        return f["t"], f["p"], f["ids"]
+
+
+def summary(out: Path) -> dict[str, Any]:
+    data: dict[str, Any] = json.loads((out / "summary.json").read_text())
+    return data
+
+
+def children(pid: int) -> list[int]:
+    """Pids of the direct children of ``pid`` (from /proc)."""
+    out = []
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            stat = (entry / "stat").read_text()
+        except OSError:
+            continue
+        fields = stat[stat.rfind(")") + 2:].split()
+        if int(fields[1]) == pid:
+            out.append(int(entry.name))
+    return out
+
+
+def cmdline(pid: int) -> list[str]:
+    try:
+        return (Path("/proc") / str(pid) / "cmdline").read_bytes().decode().split("\0")
+    except OSError:
+        return []
+
+
+def alive(pid: int) -> bool:
+    """Whether ``pid`` exists and is not a zombie."""
+    try:
+        stat = (Path("/proc") / str(pid) / "stat").read_text()
+    except OSError:
+        return False
+    return stat[stat.rfind(")") + 2] != "Z"
+
+
+def wait_gone(pids: list[int], timeout: float) -> list[int]:
+    """Wait until none of ``pids`` is alive; returns those still alive after ``timeout``."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        left = [p for p in pids if alive(p)]
+        if not left:
+            return []
+        time.sleep(0.05)
+    return [p for p in pids if alive(p)]
+
+
+def find_child(parent: int, *needle: str, timeout: float = 30.0) -> int:
+    """Pid of the child of ``parent`` whose command line contains ``needle`` (consecutive args)."""
+    deadline = time.monotonic() + timeout
+    n = len(needle)
+    while time.monotonic() < deadline:
+        for pid in children(parent):
+            args = cmdline(pid)
+            if any(tuple(args[i:i + n]) == needle for i in range(len(args))):
+                return pid
+        time.sleep(0.05)
+    raise TimeoutError(f"no child of {parent} with {needle}")
+
+
+def wait_port(port: int, proc: subprocess.Popen[Any], timeout: float = 20.0) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            raise RuntimeError(f"router exited with {proc.returncode}")
+        with socket.socket() as s:
+            s.settimeout(0.2)
+            if s.connect_ex(("127.0.0.1", port)) == 0:
+                return
+        time.sleep(0.05)
+    raise TimeoutError(f"port {port} not open")
+
+
+@contextlib.contextmanager
+def router() -> Iterator[str]:
+    """A ``formation router`` process on a free loopback port; yields its endpoint."""
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    proc = subprocess.Popen(formation("router", "--listen", endpoint, "--quiet"))
+    try:
+        wait_port(port, proc)
+        yield endpoint
+    finally:
+        stop(proc)
+
+
+def stop(proc: subprocess.Popen[Any], timeout: float = 10.0) -> None:
+    """SIGTERM, then SIGKILL; always reaped."""
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+
+
+class TruthWatcher:
+    """A Zenoh client that follows the truth feed of one agent (how far a run has got)."""
+
+    def __init__(self, endpoint: str, run_id: str, agent_id: int = 1) -> None:
+        import msgpack
+        import zenoh
+
+        from transport.keys import KeySpace
+        from transport.session import client_options, open_session
+
+        self.tick = -1
+        self.session = open_session(client_options([endpoint], None))
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            with contextlib.suppress(Exception):
+                self.tick = max(self.tick, int(msgpack.unpackb(sample.payload.to_bytes())["k"]))
+
+        self.session.declare_subscriber(KeySpace(run_id).truth(agent_id), on_sample)
+
+    def wait_tick(self, tick: int, timeout: float = 60.0) -> int:
+        deadline = time.monotonic() + timeout
+        while self.tick < tick:
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"the run did not reach tick {tick} (at {self.tick})")
+            time.sleep(0.01)
+        return self.tick
+
+    def close(self) -> None:
+        self.session.close()  # type: ignore[no-untyped-call]
+
+
+def kill_quietly(pid: int, signum: int = signal.SIGKILL) -> None:
+    with contextlib.suppress(ProcessLookupError):
+        os.kill(pid, signum)

@@ -1,0 +1,187 @@
+"""End-to-end lockstep runs: real processes on loopback against the reference simulator.
+
+Each test starts ``formation run`` (a router, a coordinator and one OS process per agent) and
+compares the trajectory with :func:`formation.reference.simulate` on the same spec: the two
+share the control law and the random streams, so the maximum difference must be at rounding
+level (< 1e-9 m), noise, delay and loss included.
+"""
+
+from __future__ import annotations
+
+import subprocess
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from formation.metrics import distance_errors
+from formation.model import compile_model
+from formation.spec import load_spec
+from tests.distributed_support import (
+    alive,
+    formation,
+    free_port,
+    new_run_id,
+    reference,
+    router,
+    summary,
+    trajectory,
+    wait_gone,
+    write_spec,
+)
+
+pytestmark = pytest.mark.slow
+
+TOL = 1e-9
+
+
+def run(spec: Path, out: Path, *extra: str, timeout: float = 120.0) -> subprocess.CompletedProcess[str]:
+    """``formation run SPEC --out OUT`` on a fresh loopback port (unless ``--connect`` is in ``extra``)."""
+    args = ["run", str(spec), "--out", str(out), "--no-record", "--quiet", "--run-id", new_run_id("ls")]
+    if "--connect" not in extra:
+        args += ["--port", str(free_port())]
+    return subprocess.run(formation(*args, *extra), capture_output=True, text=True, timeout=timeout, check=False)
+
+
+def assert_matches_reference(spec: Path, out: Path) -> None:
+    t, p, ids = trajectory(out)
+    ref = reference(spec)
+    assert p.shape == ref.p.shape
+    np.testing.assert_array_equal(t, ref.t)
+    assert float(np.max(np.abs(p - ref.p))) < TOL
+    s = summary(out)
+    assert s["backend"] == "zenoh"
+    assert s["ticks"] == ref.ticks
+    assert s["completed"] is True
+    assert s["lost_readings"] == {str(int(i)): int(c) for i, c in zip(ids, ref.lost, strict=True)}
+
+
+def test_rectangle_equals_reference_in_distinct_processes(tmp_path: Path) -> None:
+    spec = write_spec(tmp_path, "rectangle_2d", ticks=300)
+    out = tmp_path / "out"
+    done = run(spec, out)
+    assert done.returncode == 0, done.stderr
+    assert_matches_reference(spec, out)
+    s = summary(out)
+    procs = s["processes"]
+    agent_pids = [procs[f"agent-{i}"]["pid"] for i in (1, 2, 3, 4)]
+    # one OS process per agent, none of them the coordinator; all children of the launcher
+    assert len(set(agent_pids)) == 4
+    assert procs["coordinator"]["pid"] not in agent_pids
+    launcher = {procs["coordinator"]["ppid"]} | {procs[f"agent-{i}"]["ppid"] for i in (1, 2, 3, 4)}
+    assert len(launcher) == 1
+    assert launcher.isdisjoint(agent_pids)
+    assert s["rejected_messages"] == {"coordinator": 0, "agent-1": 0, "agent-2": 0, "agent-3": 0, "agent-4": 0}
+    assert not [p for p in [*agent_pids, procs["coordinator"]["pid"]] if alive(p)]
+
+
+def test_noise_delay_loss_and_random_frames_equal_reference(tmp_path: Path) -> None:
+    spec = write_spec(
+        tmp_path, "rectangle_2d", ticks=300,
+        noise={"position_sigma": 0.05}, delay={"steps": 3}, loss={"probability": 0.25},
+        agents={3: {"frame_deg": 123.4}, 4: {"frame_deg": -71.25}},
+    )
+    out = tmp_path / "out"
+    done = run(spec, out)
+    assert done.returncode == 0, done.stderr
+    assert_matches_reference(spec, out)
+    assert sum(summary(out)["lost_readings"].values()) > 0  # loss really happened (and matched)
+
+
+def test_two_runs_share_a_router_without_mixing(tmp_path: Path) -> None:
+    """The tetrahedron (3-D) and a rectangle run at the same time on one router, by run id."""
+    tetra = write_spec(tmp_path, "tetrahedron_3d", ticks=250, name="tetra")
+    rect = write_spec(tmp_path, "rectangle_2d", ticks=250, name="rect", delay={"steps": 2})
+    with router() as endpoint:
+        procs = []
+        for spec in (tetra, rect):
+            args = ["run", str(spec), "--out", str(tmp_path / spec.stem), "--no-record", "--quiet",
+                    "--connect", endpoint, "--run-id", new_run_id(spec.stem)]
+            procs.append(subprocess.Popen(formation(*args), stderr=subprocess.PIPE, text=True))
+        for p in procs:
+            _, err = p.communicate(timeout=120)
+            assert p.returncode == 0, err
+    assert_matches_reference(tetra, tmp_path / "tetra")
+    assert_matches_reference(rect, tmp_path / "rect")
+    assert summary(tmp_path / "tetra")["dimension"] == 3
+
+
+def test_lemma2_frames_of_non_orientation_agents_do_not_change_the_trajectory(tmp_path: Path) -> None:
+    """Lemma 2: the controller only sees local-frame data, so rotating the frames of the agents
+    without orientation constraints (3 and 4) leaves the world trajectory unchanged."""
+    rng = np.random.default_rng(2017)
+    a3, a4 = (float(x) for x in rng.uniform(-180.0, 180.0, size=2))
+    rotated = write_spec(tmp_path, "rectangle_2d", ticks=300, name="rotated",
+                         agents={3: {"frame_deg": a3}, 4: {"frame_deg": a4}})
+    aligned = write_spec(tmp_path, "rectangle_2d", ticks=300, name="aligned",
+                         agents={3: {"frame_deg": 0.0}, 4: {"frame_deg": 0.0}})
+    out = tmp_path / "out"
+    done = run(rotated, out)
+    assert done.returncode == 0, done.stderr
+    _, p, _ = trajectory(out)
+    ref = reference(aligned)  # world-aligned frames: an independent computation
+    assert float(np.max(np.abs(p - ref.p))) < TOL
+    assert float(np.max(np.abs(p[-1] - p[0]))) > 0.1  # and the agents did move
+
+
+def test_realtime_mode_reports_latency_jitter_and_converges(tmp_path: Path) -> None:
+    spec = write_spec(tmp_path, "rectangle_2d", ticks=150, delay={"steps": 1})
+    out = tmp_path / "out"
+    done = run(spec, out, "--mode", "realtime")
+    assert done.returncode == 0, done.stderr
+    s = summary(out)
+    assert s["mode"] == "realtime"
+    assert s["completed"] is True
+    assert 0.0 < s["latency_ms"]["median"] <= s["latency_ms"]["p99"] < 1000.0
+    assert s["loop_jitter_ms"]["median"] is not None
+    assert set(s["agents"]) == {"1", "2", "3", "4"}
+    for stats in s["agents"].values():
+        assert stats["stale_readings"] >= 0
+        assert stats["lost_readings"] >= 0
+        assert stats["query_rtt_ms"]["count"] > 0
+    _, p, _ = trajectory(out)
+    assert p.shape[0] == 151
+    # wall-clock timing differs from lockstep, but the control still works: the error shrinks
+    model = compile_model(load_spec(spec))
+    initial = float(np.max(np.abs(distance_errors(model, p[0]))))
+    assert s["max_distance_error"] < 0.1 * initial
+
+
+def test_pieces_started_one_by_one(tmp_path: Path) -> None:
+    """What docker-compose does: router, coordinator and agents as separate commands."""
+    spec = write_spec(tmp_path, "rectangle_2d", ticks=200)
+    out = tmp_path / "out"
+    run_id = new_run_id("pieces")
+    with router() as endpoint:
+        common = ["--connect", endpoint, "--run-id", run_id, "--no-record"]
+        agents = [subprocess.Popen(formation("agent", str(spec), "--id", str(i), *common)) for i in (4, 3, 2, 1)]
+        coordinator = subprocess.run(formation("coordinator", str(spec), "--out", str(out), "--quiet", *common),
+                                     capture_output=True, text=True, timeout=120, check=False)
+        codes = [a.wait(timeout=30) for a in agents]
+    assert coordinator.returncode == 0, coordinator.stderr
+    assert codes == [0, 0, 0, 0]
+    assert not wait_gone([a.pid for a in agents], 1.0)
+    assert_matches_reference(spec, out)
+
+
+def test_recording_parts_of_every_process_are_merged_into_one_recording(tmp_path: Path) -> None:
+    """Each process writes a part with the run's recording id; ``formation run`` merges them."""
+    import rerun as rr
+
+    from recording.merge import verify_recording
+
+    spec = write_spec(tmp_path, "rectangle_2d", ticks=120)
+    out = tmp_path / "out"
+    done = subprocess.run(formation("run", str(spec), "--out", str(out), "--quiet", "--keep-parts", "--port",
+                                    str(free_port()), "--run-id", new_run_id("rec")),
+                          capture_output=True, text=True, timeout=120, check=False)
+    assert done.returncode == 0, done.stderr
+    parts = sorted(p.name for p in (out / "parts").glob("*.rrd"))
+    assert parts == ["agent-1.rrd", "agent-2.rrd", "agent-3.rrd", "agent-4.rrd", "world.rrd"]
+    ids = set()
+    for part in (out / "parts").glob("*.rrd"):
+        ids |= {r.recording_id for r in rr.chunk.RrdReader(str(part)).recordings()}
+    assert len(ids) == 1  # one shared recording id
+    assert {r.recording_id for r in rr.chunk.RrdReader(str(out / "recording.rrd")).recordings()} == ids
+    verify_recording(out / "recording.rrd")
+    assert sorted(summary(out)["recording_parts"]) == sorted(str(out / "parts" / p) for p in parts)

@@ -1,0 +1,134 @@
+"""Malformed messages during a lockstep run are dropped and counted; the result is unchanged.
+
+The payloads are built by hand from the field table of ``docs/protocol.md`` (not with the
+project's encoder), published from a separate Zenoh session on the keys the coordinator and
+the agents listen to while a run is in progress.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import subprocess
+from pathlib import Path
+from typing import Any
+
+import msgpack
+import numpy as np
+import pytest
+
+from tests.distributed_support import (
+    TruthWatcher,
+    formation,
+    new_run_id,
+    reference,
+    router,
+    stop,
+    summary,
+    trajectory,
+    write_spec,
+)
+from transport.keys import KeySpace
+from transport.session import client_options, open_session
+
+pytestmark = pytest.mark.slow
+
+TICKS = 900
+
+
+def pack(doc: Any) -> bytes:
+    data: bytes = msgpack.packb(doc)
+    return data
+
+
+def bad_commands(tick: int) -> list[tuple[int, bytes]]:
+    """(agent id of the key, payload) pairs that the coordinator must reject."""
+    good = {"v": 1, "t": "command", "k": tick, "i": 1, "u": [0.1, 0.2], "ts": 0.0}
+    return [
+        (1, os.urandom(40)),
+        (1, pack(good)[:-3]),  # truncated
+        (1, pack([1, 2, 3])),  # valid msgpack, wrong shape
+        (1, pack({**good, "v": 2})),  # wrong schema version
+        (1, pack({**good, "t": "truth"})),  # wrong type
+        (1, pack({**good, "u": [math.nan, 0.0]})),
+        (1, pack({**good, "u": [1e300, 0.0]})),  # huge
+        (1, pack({**good, "u": [0.1, 0.2, 0.3]})),  # wrong dimension
+        (1, pack({**good, "i": 2})),  # wrong agent id for the key
+        (1, pack({**good, "k": tick + 100_000})),  # far future
+        (1, pack({**good, "k": 0})),  # far past
+        (99, pack({**good, "i": 99})),  # an agent that is not in the spec
+        (1, b""),
+    ]
+
+
+def bad_truths(tick: int) -> list[bytes]:
+    """Payloads on agent 2's truth feed that it must reject."""
+    good = {"v": 1, "t": "truth", "k": tick, "i": 2, "p": [0.0, 0.0], "ts": 0.0, "lost": [], "m": "lockstep"}
+    return [
+        os.urandom(64),
+        pack({**good, "v": 0}),
+        pack({**good, "p": [math.inf, 0.0]}),
+        pack({**good, "i": 3}),
+        pack({**good, "k": tick + 50_000}),
+        pack({**good, "k": 0}),
+        pack({**good, "m": "warp"}),
+        pack({**good, "lost": ["x"]}),
+        pack("truth"),
+    ]
+
+
+def bad_controls() -> list[bytes]:
+    """Payloads on the control key that every agent must reject."""
+    return [os.urandom(16), pack({"v": 1, "t": "control", "op": "explode", "k": 1, "ids": [], "reason": ""}),
+            pack({"v": 1, "t": "control", "op": "end", "k": -1, "ids": [], "reason": ""})]
+
+
+BAD_QUERIES = ["tick=abc", "tick=-5", "tick=99999999", "tick=0", ""]  # "tick=0" has expired from the history
+
+
+def test_malformed_messages_are_dropped_counted_and_change_nothing(tmp_path: Path) -> None:
+    import zenoh
+
+    spec = write_spec(tmp_path, "rectangle_2d", ticks=TICKS, noise={"position_sigma": 0.01})
+    out = tmp_path / "out"
+    run_id = new_run_id("fuzz")
+    keys = KeySpace(run_id)
+    with router() as endpoint:
+        watcher = TruthWatcher(endpoint, run_id)
+        run = subprocess.Popen(formation("run", str(spec), "--out", str(out), "--connect", endpoint, "--run-id", run_id,
+                                         "--no-record", "--quiet"), stderr=subprocess.PIPE, text=True)
+        try:
+            with open_session(client_options([endpoint], None)) as s:
+                now = watcher.wait_tick(100)
+                block = zenoh.CongestionControl.BLOCK
+                commands = bad_commands(now)
+                for agent, payload in commands:
+                    s.put(keys.command(agent), payload, congestion_control=block)
+                truths = bad_truths(now)
+                for payload in truths:
+                    s.put(keys.truth(2), payload, congestion_control=block)
+                controls = bad_controls()
+                for payload in controls:
+                    s.put(keys.control, payload, congestion_control=block)
+                refused = 0
+                for params in BAD_QUERIES:
+                    for reply in s.get(f"{keys.position(3)}?{params}", timeout=5.0):
+                        refused += reply.err is not None
+                assert watcher.tick < TICKS - 100  # all of it arrived while the run was going on
+            _, err = run.communicate(timeout=120)
+        finally:
+            watcher.close()
+            stop(run)
+    assert run.returncode == 0, err
+    assert refused == len(BAD_QUERIES)
+    _, p, _ = trajectory(out)
+    assert float(np.max(np.abs(p - reference(spec).p))) < 1e-9  # the run's result is unchanged
+    rejected = summary(out)["rejected_messages"]
+    n_control = len(controls)
+    assert rejected == {
+        "coordinator": len(commands),
+        "agent-1": n_control,
+        "agent-2": len(truths) + n_control,
+        "agent-3": len(BAD_QUERIES) + n_control,
+        "agent-4": n_control,
+    }

@@ -1,0 +1,219 @@
+"""Process faults: a SIGKILLed agent, an interrupted run, a dead coordinator, a frozen agent.
+
+Every test runs real processes on loopback and checks the exit code, the one-line message, the
+outputs written so far (against the reference simulator's prefix) and that no child survives.
+"""
+
+from __future__ import annotations
+
+import re
+import signal
+import subprocess
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tests.distributed_support import (
+    TruthWatcher,
+    alive,
+    children,
+    find_child,
+    formation,
+    kill_quietly,
+    new_run_id,
+    reference,
+    router,
+    stop,
+    summary,
+    trajectory,
+    wait_gone,
+    write_spec,
+)
+
+pytestmark = pytest.mark.slow
+
+LONG = 20_000  # ticks: far more than any test waits for (the run is always cut short)
+
+
+def start_run(spec: Path, out: Path, endpoint: str, run_id: str) -> subprocess.Popen[str]:
+    return subprocess.Popen(
+        formation("run", str(spec), "--out", str(out), "--connect", endpoint, "--run-id", run_id, "--no-record",
+                  "--quiet"),
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def assert_prefix_of_reference(spec: Path, out: Path, ticks: int) -> None:
+    """The outputs written so far hold exactly ticks 0..``ticks`` of the reference trajectory."""
+    t, p, _ = trajectory(out)
+    assert p.shape[0] == ticks + 1
+    ref = reference(spec)
+    assert float(np.max(np.abs(p - ref.p[: ticks + 1]))) < 1e-9
+    np.testing.assert_allclose(t, ref.t[: ticks + 1], rtol=0, atol=1e-12)
+
+
+def test_sigkilled_agent_aborts_with_exit_3_naming_agent_and_tick(tmp_path: Path) -> None:
+    spec = write_spec(tmp_path, "rectangle_2d", ticks=LONG)
+    out = tmp_path / "out"
+    run_id = new_run_id("kill")
+    with router() as endpoint:
+        watcher = TruthWatcher(endpoint, run_id)
+        run = start_run(spec, out, endpoint, run_id)
+        try:
+            victim = find_child(run.pid, "--id", "3")
+            watcher.wait_tick(100)
+            kids = children(run.pid)
+            kill_quietly(victim)
+            killed_at = time.monotonic()
+            _, err = run.communicate(timeout=60)
+        finally:
+            watcher.close()
+            stop(run)
+    elapsed = time.monotonic() - killed_at
+    assert run.returncode == 3
+    lines = err.strip().splitlines()
+    assert len(lines) == 1, err
+    m = re.fullmatch(r"formation: error: agent 3 lost at tick (\d+) \(on_agent_loss = 'abort'\)", lines[0])
+    assert m, lines[0]
+    tick = int(m.group(1))
+    assert tick >= 100
+    assert elapsed < 10.0  # noticed at once (liveliness), then outputs written and children stopped
+    s = summary(out)
+    assert (s["status"], s["completed"], s["ticks"]) == ("agent-lost", False, tick)
+    assert s["error"] == lines[0].removeprefix("formation: error: ")
+    assert_prefix_of_reference(spec, out, tick)
+    assert not wait_gone(kids, 5.0)
+
+
+def test_sigint_stops_every_child_keeps_outputs_and_exits_130(tmp_path: Path) -> None:
+    spec = write_spec(tmp_path, "rectangle_2d", ticks=LONG)
+    out = tmp_path / "out"
+    run_id = new_run_id("int")
+    with router() as endpoint:
+        watcher = TruthWatcher(endpoint, run_id)
+        run = start_run(spec, out, endpoint, run_id)
+        try:
+            find_child(run.pid, "--id", "4")
+            watcher.wait_tick(50)
+            kids = children(run.pid)
+            assert len(kids) == 5  # coordinator + 4 agents (the router is the test's)
+            run.send_signal(signal.SIGINT)
+            _, err = run.communicate(timeout=60)
+        finally:
+            watcher.close()
+            stop(run)
+    assert run.returncode == 130
+    assert re.search(r"^formation: interrupted by SIGINT at tick (\d+); outputs written to ", err, re.M), err
+    assert not wait_gone(kids, 5.0)
+    s = summary(out)
+    assert (s["status"], s["completed"]) == ("interrupted", False)
+    assert s["ticks"] >= 50
+    assert_prefix_of_reference(spec, out, s["ticks"])
+
+
+def test_run_started_router_is_stopped_too(tmp_path: Path) -> None:
+    """Without --connect the launcher's own router is a child: it must go as well."""
+    spec = write_spec(tmp_path, "rectangle_2d", ticks=LONG)
+    out = tmp_path / "out"
+    from tests.distributed_support import free_port
+
+    port = free_port()
+    run = subprocess.Popen(formation("run", str(spec), "--out", str(out), "--port", str(port), "--no-record",
+                                     "--quiet", "--run-id", new_run_id("own")),
+                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        router_pid = find_child(run.pid, "router")
+        find_child(run.pid, "--id", "4")
+        kids = children(run.pid)
+        time.sleep(0.5)
+        run.send_signal(signal.SIGINT)
+        run.communicate(timeout=60)
+    finally:
+        stop(run)
+    assert run.returncode == 130
+    assert router_pid in kids
+    assert not wait_gone(kids, 5.0)
+
+
+def test_dead_coordinator_makes_agents_exit_within_seconds(tmp_path: Path) -> None:
+    spec = write_spec(tmp_path, "rectangle_2d", ticks=LONG)
+    run_id = new_run_id("coord")
+    with router() as endpoint:
+        common = ["--connect", endpoint, "--run-id", run_id, "--no-record"]
+        agents = [subprocess.Popen(formation("agent", str(spec), "--id", str(i), *common),
+                                   stderr=subprocess.PIPE, text=True) for i in (1, 2, 3, 4)]
+        coordinator = subprocess.Popen(formation("coordinator", str(spec), "--out", str(tmp_path / "out"), "--quiet",
+                                                 *common), stderr=subprocess.PIPE, text=True)
+        watcher = TruthWatcher(endpoint, run_id)
+        try:
+            watcher.wait_tick(50)
+            coordinator.kill()
+            killed_at = time.monotonic()
+            errors = [a.communicate(timeout=30)[1] for a in agents]
+            elapsed = time.monotonic() - killed_at
+        finally:
+            watcher.close()
+            for p in [*agents, coordinator]:
+                stop(p)
+                if p.stderr:
+                    p.stderr.close()
+    assert elapsed < 6.0
+    assert [a.returncode for a in agents] == [4, 4, 4, 4]
+    for i, err in zip((1, 2, 3, 4), errors, strict=True):
+        assert re.fullmatch(rf"formation: error: agent {i}: the coordinator of run '{run_id}' was lost at tick "
+                            r"\d+; stopping\n", err), err
+
+
+def test_freeze_policy_keeps_going_with_the_lost_agent_frozen(tmp_path: Path) -> None:
+    spec = write_spec(tmp_path, "rectangle_2d", ticks=600, run={"on_agent_loss": "freeze"})
+    out = tmp_path / "out"
+    run_id = new_run_id("freeze")
+    with router() as endpoint:
+        watcher = TruthWatcher(endpoint, run_id)
+        run = start_run(spec, out, endpoint, run_id)
+        try:
+            victim = find_child(run.pid, "--id", "4")
+            watcher.wait_tick(100)
+            kill_quietly(victim)
+            _, err = run.communicate(timeout=120)
+        finally:
+            watcher.close()
+            stop(run)
+    assert run.returncode == 0, err
+    assert re.search(r"agent 4 lost at tick \d+ \(on_agent_loss = 'freeze'\); frozen in place", err), err
+    s = summary(out)
+    assert (s["completed"], s["ticks"]) == (True, 600)
+    k = s["lost_agents"]["4"]
+    assert 100 <= k < 600
+    _, p, ids = trajectory(out)
+    row = list(ids).index(4)
+    assert np.all(p[k:, row] == p[k, row])  # frozen from the tick it was lost
+    assert float(np.max(np.abs(p[k:, 0] - p[k, 0]))) > 0  # the others keep moving
+    assert s["rejected_messages"]["agent-4"] is None  # no report from a dead process
+    assert not alive(victim)
+
+
+def test_frozen_agent_process_is_detected_through_the_short_lease(tmp_path: Path) -> None:
+    spec = write_spec(tmp_path, "rectangle_2d", ticks=LONG)
+    out = tmp_path / "out"
+    run_id = new_run_id("stop")
+    with router() as endpoint:
+        watcher = TruthWatcher(endpoint, run_id)
+        run = start_run(spec, out, endpoint, run_id)
+        victim = -1
+        try:
+            victim = find_child(run.pid, "--id", "2")
+            watcher.wait_tick(50)
+            kill_quietly(victim, signal.SIGSTOP)
+            stopped_at = time.time()
+            _, err = run.communicate(timeout=60)
+        finally:
+            kill_quietly(victim, signal.SIGCONT)
+            watcher.close()
+            stop(run)
+    assert run.returncode == 3
+    assert re.fullmatch(r"formation: error: agent 2 lost at tick \d+ \(on_agent_loss = 'abort'\)\n", err), err
+    detected = (out / "summary.json").stat().st_mtime - stopped_at  # the coordinator wrote it on detection
+    assert detected < 4.0  # lease 1 s, not Zenoh's default 10 s
+    assert not wait_gone([victim], 5.0)

@@ -1,0 +1,151 @@
+"""Real Zenoh sessions on loopback: the router command, liveliness, the waker, CLI errors."""
+
+from __future__ import annotations
+
+import queue
+import re
+import signal
+import subprocess
+import sys
+import textwrap
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import pytest
+
+from tests.distributed_support import formation, free_port, new_run_id, router, stop, wait_port, write_spec
+from transport.liveliness import watch_tokens
+from transport.session import client_options, open_session
+from transport.wakeup import Waker
+
+HOLDER = textwrap.dedent("""
+    import sys, time
+    from transport.liveliness import declare_token
+    from transport.session import client_options, open_session
+    with open_session(client_options([sys.argv[1]], None)) as s:
+        token = declare_token(s, sys.argv[2])
+        print("up", flush=True)
+        time.sleep(60)
+""")
+
+
+def _token_holder(endpoint: str, key: str) -> subprocess.Popen[str]:
+    proc = subprocess.Popen([sys.executable, "-c", HOLDER, endpoint, key], stdout=subprocess.PIPE, text=True)
+    assert proc.stdout is not None
+    assert proc.stdout.readline() == "up\n"
+    return proc
+
+
+@pytest.mark.parametrize(("signum", "within_s"), [(signal.SIGKILL, 1.0), (signal.SIGSTOP, 2.5)])
+def test_liveliness_notices_a_killed_or_frozen_process(signum: int, within_s: float) -> None:
+    """SIGKILL: the link closes, seen at once; SIGSTOP: the 1 s lease expires (Zenoh's default is 10 s)."""
+    key = f"formation/{new_run_id('live')}/alive/agent/1"
+    with router() as endpoint, open_session(client_options([endpoint], None)) as s:
+        changes: queue.SimpleQueue[tuple[str, bool, float]] = queue.SimpleQueue()
+        watch_tokens(s, key, lambda k, alive: changes.put((k, alive, time.monotonic())))
+        holder = _token_holder(endpoint, key)
+        try:
+            assert changes.get(timeout=10)[:2] == (key, True)
+            sent = time.monotonic()
+            holder.send_signal(signum)
+            gone_key, alive, at = changes.get(timeout=15)
+        finally:
+            holder.kill()
+            holder.wait()
+            if holder.stdout:
+                holder.stdout.close()
+    assert (gone_key, alive) == (key, False)
+    assert at - sent < within_s
+
+
+def test_waker_heartbeat_and_wake_end_a_blocked_recv() -> None:
+    import zenoh
+
+    with router() as endpoint, open_session(client_options([endpoint], None)) as s:
+        sub = s.declare_subscriber("formation/waker-test/**", zenoh.handlers.FifoChannel(16))
+        events: queue.SimpleQueue[tuple[object, ...]] = queue.SimpleQueue()
+        waker = Waker(s, "formation/waker-test/_wake", events, period_s=0.1).start(handle_signals=False)
+        try:
+            t0 = time.monotonic()
+            sample = sub.recv()  # nothing else publishes here: only the heartbeat can end this
+            assert str(sample.key_expr) == "formation/waker-test/_wake"
+            assert time.monotonic() - t0 < 1.0
+            threading.Timer(0.05, waker.wake).start()
+            assert str(sub.recv().key_expr) == "formation/waker-test/_wake"
+        finally:
+            waker.close()
+
+
+def test_router_runs_until_sigterm_and_exits_0() -> None:
+    port = free_port()
+    proc = subprocess.Popen(formation("router", "--listen", f"tcp/127.0.0.1:{port}"), stderr=subprocess.PIPE, text=True)
+    try:
+        wait_port(port, proc)
+        time.sleep(0.2)
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=10)
+    finally:
+        stop(proc)
+    assert proc.returncode == 0
+    assert err.startswith(f"formation router: listening on tcp/127.0.0.1:{port} (zid ")
+
+
+def test_router_on_a_busy_port_is_a_one_line_error() -> None:
+    with router() as endpoint:
+        done = subprocess.run(formation("router", "--listen", endpoint), capture_output=True, text=True, timeout=30,
+                              check=False)
+    assert done.returncode == 4
+    lines = done.stderr.strip().splitlines()
+    assert len(lines) == 1
+    assert lines[0].startswith(f"formation: error: cannot open a Zenoh router session on {endpoint}: ")
+    assert "Address already in use" in lines[0]
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["agent", "{spec}", "--id", "9"], r"--id: agent 9 is not in {spec} \(ids: 1, 2, 3, 4\)"),
+        (["agent", "{spec}", "--id", "1", "--run-id", "a/b"], r"--run-id: expected 1-64 characters .*got 'a/b'"),
+        (["agent", "{spec}", "--id", "1", "--connect", "nowhere"],
+         r"--connect: expected an endpoint like tcp/127\.0\.0\.1:7447, got 'nowhere'"),
+        (["coordinator", "{spec}", "--out", "{tmp}/o", "--wait-agents", "0"],
+         r"--wait-agents: expected a number > 0, got 0"),
+        (["run", "{spec}", "--out", "{tmp}/o", "--port", "70000"],
+         r"--port: expected a TCP port in \[1, 65535\], got 70000"),
+        (["run", "{tmp}/missing.toml", "--out", "{tmp}/o"], r"{tmp}/missing\.toml: no such file"),
+    ],
+)
+def test_bad_command_lines_fail_before_anything_starts(tmp_path: Path, args: list[str], message: str,
+                                                      cli: Callable[..., tuple[int, str, str]]) -> None:
+    spec = write_spec(tmp_path, "rectangle_2d", ticks=10)
+    fill = {"spec": str(spec), "tmp": str(tmp_path)}
+    code, _out, err = cli(*(a.format(**fill) for a in args))
+    assert code == 2
+    assert re.fullmatch(f"formation: error: {message.format(**fill)}\n", err), err
+    assert not (tmp_path / "o").exists()
+
+
+def test_coordinator_without_agents_gives_up_naming_them(tmp_path: Path) -> None:
+    spec = write_spec(tmp_path, "rectangle_2d", ticks=10)
+    run_id = new_run_id("noagents")
+    with router() as endpoint:
+        done = subprocess.run(formation("coordinator", str(spec), "--out", str(tmp_path / "o"), "--connect", endpoint,
+                                        "--run-id", run_id, "--wait-agents", "1", "--no-record"),
+                              capture_output=True, text=True, timeout=60, check=False)
+    assert done.returncode == 4
+    assert done.stderr == (f"formation: error: agents 1, 2, 3, 4 of run '{run_id}' not up within 1 s "
+                           "(started with the same --run-id and router?)\n")
+    assert not (tmp_path / "o" / "summary.json").exists()
+
+
+def test_agent_without_coordinator_exits_non_zero(tmp_path: Path) -> None:
+    spec = write_spec(tmp_path, "rectangle_2d", ticks=10)
+    run_id = new_run_id("nocoord")
+    with router() as endpoint:
+        done = subprocess.run(formation("agent", str(spec), "--id", "1", "--connect", endpoint, "--run-id", run_id,
+                                        "--wait-coordinator", "2", "--no-record"),
+                              capture_output=True, text=True, timeout=60, check=False)
+    assert done.returncode == 4
+    assert done.stderr == f"formation: error: agent 1: no coordinator for run '{run_id}' within 2 s\n"
