@@ -29,7 +29,7 @@ def register(sub: Any) -> None:
 
 
 def cmd_agent(args: argparse.Namespace) -> int:
-    from coordinator.commands import recording_id_for
+    from coordinator.commands import recording_id_for, secure_options
     from formation.model import compile_model
     from formation.outputs import prepare_out_dir
     from formation.spec import load_spec
@@ -39,7 +39,7 @@ def cmd_agent(args: argparse.Namespace) -> int:
     if not args.wait_coordinator > 0:
         raise UsageError(f"--wait-coordinator: expected a number > 0, got {args.wait_coordinator:g}")
     keys = KeySpace(check_run_id(args.run_id))
-    options = client_options(args.connect, args.listen, args.lease_ms, args.connect_timeout)
+    options = secure_options(client_options(args.connect, args.listen, args.lease_ms, args.connect_timeout), args)
     spec = load_spec(args.spec)  # the coordinator runs the full analysis; the agent needs the model only
     if args.agent_id not in spec.ids:
         known = ", ".join(map(str, spec.ids[:12])) + (", ..." if len(spec.ids) > 12 else "")

@@ -47,7 +47,7 @@ from formation.sensing import Sensor, SensorStreams
 from formation.spec import Mode
 from transport import codec
 from transport.keys import KeySpace
-from transport.liveliness import declare_token, watch_tokens
+from transport.liveliness import ROUTER_OUTAGE_GRACE_S, declare_token, router_reachable, watch_tokens
 from transport.wakeup import SIGNAL_EVENT, StampedReceiver, Waker
 
 if TYPE_CHECKING:
@@ -171,6 +171,8 @@ class AgentProcess:
         self.cpu_start = time.thread_time()
         self.coordinator_seen = False
         self.coordinator_gone_at: float | None = None
+        self.coordinator_grace = COORDINATOR_GRACE_S
+        self.had_router = False
         self.ended: str | None = None
 
     # ------------------------------------------------------------------ set-up and tear-down
@@ -181,6 +183,7 @@ class AgentProcess:
 
         keys = self.keys
         self.session = session
+        self.had_router = router_reachable(session)
         self.position_key = keys.position(self.id)
         self.reply_key = zenoh.KeyExpr(self.position_key)  # parsed once, not on every reply
         self.wake_key = f"{keys.truth(self.id)}/_wake"
@@ -220,7 +223,8 @@ class AgentProcess:
         self.waker.wake()
 
     def _queue_coordinator(self, _key: str, alive: bool) -> None:  # a Zenoh thread
-        self.events.put(("coordinator", alive))
+        router_gone = not alive and self.had_router and not router_reachable(self.session)
+        self.events.put(("coordinator", alive, router_gone))
         self.waker.wake()
 
     def _declare_queriers(self) -> None:
@@ -251,6 +255,8 @@ class AgentProcess:
                     self.coordinator_gone_at = None
                 elif self.coordinator_seen:
                     self.coordinator_gone_at = time.monotonic()
+                    # the router died (not necessarily the coordinator): give it time to come back
+                    self.coordinator_grace = ROUTER_OUTAGE_GRACE_S if item[2] else COORDINATOR_GRACE_S
             elif kind == SIGNAL_EVENT:
                 raise _Exit(0 if self.ended == "end" else 128 + int(item[1]))
         now = time.monotonic()
@@ -260,7 +266,7 @@ class AgentProcess:
             raise _Exit(4, f"agent {self.id}: no coordinator for run {self.keys.run_id!r} within "
                            f"{self.config.wait_coordinator_s:g} s")
         gone = self.coordinator_gone_at
-        if gone is not None and now - gone >= COORDINATOR_GRACE_S:
+        if gone is not None and now - gone >= self.coordinator_grace:
             raise _Exit(4, f"agent {self.id}: the coordinator of run {self.keys.run_id!r} was lost at tick "
                            f"{max(self.newest, 0)}; stopping")
 

@@ -9,7 +9,7 @@ from typing import Any
 
 from formation.errors import FormationError, UsageError
 from transport.keys import DEFAULT_RUN_ID, check_run_id
-from transport.session import DEFAULT_CONNECT_TIMEOUT_S, DEFAULT_LEASE_MS, DEFAULT_ROUTER_LISTEN
+from transport.session import DEFAULT_CONNECT_TIMEOUT_S, DEFAULT_LEASE_MS, DEFAULT_ROUTER_LISTEN, SessionOptions
 
 _EPILOG_PIECES = (
     "Key expressions are namespaced by --run-id (formation/<run-id>/...), so several runs can share "
@@ -29,6 +29,25 @@ def add_session_flags(p: argparse.ArgumentParser) -> None:
                    help=f"Zenoh link lease: a silent process counts as gone after N ms (default {DEFAULT_LEASE_MS})")
     p.add_argument("--connect-timeout", type=float, default=DEFAULT_CONNECT_TIMEOUT_S, metavar="SECONDS",
                    help=f"keep trying to reach the router this long (default {DEFAULT_CONNECT_TIMEOUT_S:g})")
+    p.add_argument("--credentials", metavar="FILE",
+                   help="log in to a secured router with the user and password in FILE (JSON {\"user\": ..., "
+                        "\"password\": ...}, mode 0600; formation run --secure writes one per process)")
+    p.add_argument("--tls-ca", metavar="FILE",
+                   help="CA certificate (PEM) that signed the router's TLS certificate (for tls/ endpoints)")
+
+
+def secure_options(options: SessionOptions, args: argparse.Namespace) -> SessionOptions:
+    """``options`` plus the ``--credentials`` login and the ``--tls-ca`` trust anchor, if given."""
+    from transport.security import TlsFiles, client_entries, load_credentials, tls_entries
+
+    tls = None
+    if args.tls_ca:
+        tls = TlsFiles(Path(args.tls_ca))
+        tls.check(for_router=False)
+    if args.credentials:
+        user, password = load_credentials(args.credentials)
+        return options.with_entries(client_entries(user, password, tls))
+    return options.with_entries(tls_entries(tls, for_router=False)) if tls is not None else options
 
 
 def add_record_flags(p: argparse.ArgumentParser) -> None:
@@ -70,6 +89,13 @@ def register(sub: Any) -> None:
                    help="how long the coordinator waits for every agent to come up (default 60)")
     p.add_argument("--lease-ms", type=int, default=DEFAULT_LEASE_MS, metavar="N",
                    help=f"Zenoh link lease of every process (default {DEFAULT_LEASE_MS})")
+    p.add_argument("--secure", action="store_true",
+                   help="per-run credentials for every process and an access-control policy on the run's router: "
+                        "each agent may publish only its own keys and query only its neighbours, only the "
+                        "coordinator publishes the truth feed and receives commands (see docs/failure-modes.md)")
+    p.add_argument("--tls-ca", metavar="FILE", help="with --secure: CA certificate (PEM) that signed --tls-certificate")
+    p.add_argument("--tls-certificate", metavar="FILE", help="with --secure: the router's TLS certificate (PEM)")
+    p.add_argument("--tls-key", metavar="FILE", help="with --secure: the router's TLS private key (PEM)")
     p.set_defaults(handler=cmd_run)
 
     p = sub.add_parser("router", help="run a Zenoh router (plain Python) until SIGINT/SIGTERM",
@@ -82,6 +108,9 @@ def register(sub: Any) -> None:
     p.add_argument("--lease-ms", type=int, default=DEFAULT_LEASE_MS, metavar="N",
                    help=f"Zenoh link lease in ms (default {DEFAULT_LEASE_MS})")
     p.add_argument("--quiet", action="store_true", help="do not print the listening line")
+    p.add_argument("--security-config", metavar="FILE",
+                   help="JSON object of extra Zenoh configuration entries (user/password dictionary, access "
+                        "control, TLS), as written by formation run --secure")
     p.set_defaults(handler=cmd_router)
 
     p = sub.add_parser(
@@ -115,7 +144,12 @@ def cmd_router(args: argparse.Namespace) -> int:
     from coordinator.router import run_router
     from transport.session import router_options
 
-    return run_router(router_options(args.listen, args.lease_ms, args.connect), quiet=args.quiet)
+    options = router_options(args.listen, args.lease_ms, args.connect)
+    if args.security_config:
+        from transport.security import load_entries
+
+        options = options.with_entries(load_entries(args.security_config))
+    return run_router(options, quiet=args.quiet)
 
 
 def cmd_coordinator(args: argparse.Namespace) -> int:
@@ -128,7 +162,7 @@ def cmd_coordinator(args: argparse.Namespace) -> int:
     _positive(args.tick_timeout, "--tick-timeout")
     positive_int(args.stride, "--stride")
     keys = KeySpace(check_run_id(args.run_id))
-    options = client_options(args.connect, args.listen, args.lease_ms, args.connect_timeout)
+    options = secure_options(client_options(args.connect, args.listen, args.lease_ms, args.connect_timeout), args)
     spec, analysis = load_and_analyse(args.spec)
     out = prepare_out_dir(args.out)
     from coordinator.world import CoordinatorConfig, run_coordinator
@@ -140,6 +174,25 @@ def cmd_coordinator(args: argparse.Namespace) -> int:
         quiet=args.quiet, stride=args.stride,
     )
     return run_coordinator(analysis, config, options)
+
+
+def _run_tls(args: argparse.Namespace) -> Any:
+    """The TLS files of ``formation run --secure`` (None without TLS); UsageError when inconsistent."""
+    if args.secure and args.connect:
+        raise UsageError("--secure: the run's credentials are made for its own router; drop --connect")
+    given = [args.tls_ca, args.tls_certificate, args.tls_key]
+    if not any(given):
+        return None
+    if not args.secure:
+        raise UsageError("--tls-ca/--tls-certificate/--tls-key: only with --secure")
+    from transport.security import TlsFiles
+
+    for flag, value in zip(("--tls-ca", "--tls-certificate", "--tls-key"), given, strict=True):
+        if not value:
+            raise UsageError(f"{flag}: expected a PEM file, got nothing (TLS needs all three files)")
+    tls = TlsFiles(Path(args.tls_ca).resolve(), Path(args.tls_certificate).resolve(), Path(args.tls_key).resolve())
+    tls.check(for_router=True)
+    return tls
 
 
 def cmd_run(args: argparse.Namespace) -> int:
@@ -154,6 +207,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     check_port(args.port)
     check_lease(args.lease_ms)
     _positive(args.wait_agents, "--wait-agents")
+    tls = _run_tls(args)
     spec, _analysis = load_and_analyse(args.spec)  # every spec error before any process starts
     out = prepare_out_dir(args.out)
     record = not args.no_record
@@ -166,12 +220,13 @@ def cmd_run(args: argparse.Namespace) -> int:
         spec_path=str(Path(args.spec)), out_dir=out, run_id=run_id, mode=args.mode or spec.run.mode,
         connect=args.connect, port=args.port, record=record, recording_id=str(uuid.uuid4()) if record else None,
         quiet=args.quiet, wait_agents_s=args.wait_agents, lease_ms=args.lease_ms, agent_ids=spec.ids,
-        live_url=live_url,
+        live_url=live_url, secure=args.secure, tls=tls,
+        neighbours={i: tuple(_analysis.model.neighbourhood(i).ids) for i in spec.ids} if args.secure else {},
     )
     code = launcher.run()
     if record:
         try:
-            merge_parts(out, args.keep_parts)
+            merge_parts(out, args.keep_parts, since=launcher.started_wall - 1.0)
         except FormationError as err:  # the parts are kept; the run's exit code stands
             print(f"formation run: could not merge the recording parts: {err}", file=sys.stderr)
     return code

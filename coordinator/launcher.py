@@ -19,10 +19,12 @@ from __future__ import annotations
 
 import contextlib
 import ctypes
+import shutil
 import signal
 import socket
 import subprocess
 import sys
+import tempfile
 import time
 import uuid
 from dataclasses import dataclass, field
@@ -118,6 +120,12 @@ class Launcher:
     router: Child | None = None
     failed: bool = False
     last_signal: int = signal.SIGINT
+    secure: bool = False
+    neighbours: dict[int, tuple[int, ...]] = field(default_factory=dict)
+    tls: Any = None  # transport.security.TlsFiles with --secure and TLS
+    secrets: Any = None  # transport.security.RunSecurity of a --secure run
+    secrets_root: Path | None = None
+    started_wall: float = 0.0  # time.time() at the start (parts older than this are not this run's)
 
     def _start(self, role: str, args: list[str], stderr: int | None = None) -> Child:
         proc = subprocess.Popen(formation_command(*args), stdin=subprocess.DEVNULL, stderr=stderr, process_group=0,
@@ -139,10 +147,26 @@ class Launcher:
         trying to connect until it listens.
         """
         port = self.port if self.port is not None else free_port()
-        endpoint = f"tcp/127.0.0.1:{port}"
+        endpoint = f"tls/localhost:{port}" if self.tls is not None else f"tcp/127.0.0.1:{port}"
+        extra = ["--security-config", str(self.secrets.router_config)] if self.secrets is not None else []
         self.router = self._start("router", ["router", "--listen", endpoint, "--lease-ms", str(self.lease_ms),
-                                             "--quiet"], stderr=subprocess.PIPE)
+                                             "--quiet", *extra], stderr=subprocess.PIPE)
         return endpoint
+
+    def _write_secrets(self) -> None:
+        """``--secure``: fresh credentials and the access-control policy in a private temp dir."""
+        from transport.keys import KeySpace
+        from transport.security import write_run_security
+
+        self.secrets_root = Path(tempfile.mkdtemp(prefix="formation-secure-"))  # mode 0700
+        self.secrets = write_run_security(self.secrets_root / "run", KeySpace(self.run_id), self.neighbours,
+                                          self.tls)
+
+    def _login_args(self, user: str) -> list[str]:
+        if self.secrets is None:
+            return []
+        args = ["--credentials", str(self.secrets.credentials_of(user))]
+        return args + (["--tls-ca", str(self.tls.ca_certificate)] if self.tls is not None else [])
 
     def _piece_args(self, endpoint: str) -> list[str]:
         args = ["--connect", endpoint, "--run-id", self.run_id, "--lease-ms", str(self.lease_ms)]
@@ -158,18 +182,22 @@ class Launcher:
 
     def run(self) -> int:
         """Run the whole thing; returns the coordinator's exit code (130 after an interrupt)."""
+        self.started_wall = time.time()
         previous = {s: signal.signal(s, self._on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
         try:
+            if self.secure:
+                self._write_secrets()
             endpoint = self.connect if self.connect else self._start_router()
             common = self._piece_args(endpoint)
             coordinator_args = ["coordinator", self.spec_path, "--out", str(self.out_dir), "--mode", self.mode,
-                                "--wait-agents", f"{self.wait_agents_s:g}", *common]
+                                "--wait-agents", f"{self.wait_agents_s:g}", *common, *self._login_args("coordinator")]
             if self.quiet:
                 coordinator_args.append("--quiet")
             coordinator = self._start("coordinator", coordinator_args)
             for agent_id in self.agent_ids:
                 self._start(f"agent-{agent_id}", ["agent", self.spec_path, "--id", str(agent_id),
-                                                  "--out", str(self.out_dir), *common])
+                                                  "--out", str(self.out_dir), *common,
+                                                  *self._login_args(f"agent-{agent_id}")])
             return self._supervise(coordinator)
         except KeyboardInterrupt:
             return 128 + self.last_signal
@@ -178,6 +206,8 @@ class Launcher:
             raise
         finally:
             self._cleanup()
+            if self.secrets_root is not None:  # the run's secrets do not outlive it
+                shutil.rmtree(self.secrets_root, ignore_errors=True)
             for s, h in previous.items():
                 signal.signal(s, h)
 
@@ -200,6 +230,13 @@ class Launcher:
         if self.interrupts:
             return 128 + self.last_signal
         code = coordinator.proc.returncode
+        if code is not None and code < 0:  # killed: it could not say anything itself
+            try:
+                name = signal.Signals(-code).name
+            except ValueError:
+                name = f"signal {-code}"
+            print(f"formation: error: the coordinator (pid {coordinator.pid}) was killed by {name}; the outputs "
+                  f"so far (the last checkpoint) are in {self.out_dir}", file=sys.stderr)
         return code if code is not None and code >= 0 else 128 - (code or 0)
 
     def _cleanup(self) -> None:
@@ -258,19 +295,25 @@ def new_run_id() -> str:
     return uuid.uuid4().hex[:12]
 
 
-def recording_parts(out_dir: Path) -> list[Path]:
+def recording_parts(out_dir: Path, since: float | None = None) -> list[Path]:
     """The recording parts of the run in ``out_dir``: those listed in ``summary.json`` when it
     exists (the coordinator collects the agents' paths), else every ``parts/*.rrd``."""
     try:
         listed = read_summary(out_dir).get("recording_parts")
     except (OSError, ValueError):
         listed = None
+    found = sorted((out_dir / "parts").glob("*.rrd"))
     if listed:
-        return [p for p in (Path(x) for x in listed) if p.is_file()]
-    return sorted((out_dir / "parts").glob("*.rrd"))
+        chosen = [p for p in (Path(x) for x in listed) if p.is_file()]
+        known = {p.resolve() for p in chosen}
+        # plus the unfinished parts of processes that died (not listed: they sent no report);
+        # `rerun rrd merge` salvages what they wrote
+        return chosen + [p for p in found if p.resolve() not in known
+                         and (since is None or p.stat().st_mtime >= since)]
+    return found
 
 
-def merge_parts(out_dir: Path, keep_parts: bool) -> Path | None:
+def merge_parts(out_dir: Path, keep_parts: bool, since: float | None = None) -> Path | None:
     """Merge the run's recording parts into ``DIR/recording.rrd``; None when there is nothing to merge."""
     try:
         from recording.merge import merge_recordings
@@ -278,7 +321,7 @@ def merge_parts(out_dir: Path, keep_parts: bool) -> Path | None:
         if err.name not in ("recording.merge", "recording"):
             raise
         return None
-    parts = recording_parts(out_dir)
+    parts = recording_parts(out_dir, since)
     if not parts:
         return None
     return merge_recordings(parts, out_dir / "recording.rrd", keep_parts=keep_parts)

@@ -44,7 +44,7 @@ from formation.outputs import SUMMARY, write_summary, write_trajectory
 from formation.spec import Mode
 from transport import codec
 from transport.keys import KeySpace
-from transport.liveliness import declare_token, watch_tokens
+from transport.liveliness import ROUTER_OUTAGE_GRACE_S, declare_token, router_reachable, watch_tokens
 from transport.wakeup import SIGNAL_EVENT, StampedReceiver, Waker
 
 if TYPE_CHECKING:
@@ -149,6 +149,8 @@ class Coordinator:
         self.outputs_written = False
         self.agent_counts: dict[int, tuple[int, int]] = {}  # agent -> (stale, lost) readings so far
         self.last_latency_ms: dict[int, float] = {}
+        self.had_router = False  # connected to a router at start (client of `formation router`)
+        self.suspects: dict[int, float] = {}  # agent -> perf_counter() its token went while no router was reachable
 
     # ------------------------------------------------------------------ plumbing
 
@@ -168,17 +170,22 @@ class Coordinator:
         session.declare_subscriber(k.all_reports, self._queue_report)
         watch_tokens(session, k.alive_agents, self._queue_alive)
         self.token = declare_token(session, k.alive_coordinator)
+        self.session = session
+        self.had_router = router_reachable(session)
 
     def _queue_report(self, sample: zenoh.Sample) -> None:  # a Zenoh thread
         self.events.put(("report", str(sample.key_expr), sample.payload.to_bytes()))
         self.waker.wake()
 
     def _queue_alive(self, key: str, alive: bool) -> None:  # a Zenoh thread
-        self.events.put(("alive", key, alive))
+        router_gone = not alive and self.had_router and not router_reachable(self.session)
+        self.events.put(("alive", key, alive, router_gone))
         self.waker.wake()
 
     def _events(self) -> None:
         """Handle the queued rare events (liveliness changes, reports, signals)."""
+        if self.suspects:
+            self._check_suspects()
         while True:
             try:
                 item = self.events.get_nowait()
@@ -186,12 +193,21 @@ class Coordinator:
                 return
             kind = item[0]
             if kind == "alive":
-                self._on_alive(item[1], item[2])
+                self._on_alive(item[1], item[2], item[3])
             elif kind == "report":
                 self._on_report(item[1], item[2])
             elif kind == SIGNAL_EVENT and self.stop is None:
                 name = signal.Signals(item[1]).name
                 self.stop = _Stop("interrupted", f"interrupted by {name} at tick {self.k}", 128 + int(item[1]))
+
+    def _check_suspects(self) -> None:
+        """Agents whose token went during a router outage and did not come back in time are lost."""
+        now = time.perf_counter()
+        for agent, since in list(self.suspects.items()):
+            if now - since >= ROUTER_OUTAGE_GRACE_S:
+                del self.suspects[agent]
+                if self.stop is None and not self.finishing and not self.frozen[self.row[agent]]:
+                    self._agent_lost(agent)
 
     def _receive(self, sample: zenoh.Sample) -> None:
         """One sample of the command channel: a command, or the waker's heartbeat."""
@@ -249,11 +265,12 @@ class Coordinator:
         except codec.MessageError:
             self.counters.rejected += 1
 
-    def _on_alive(self, key: str, alive: bool) -> None:
+    def _on_alive(self, key: str, alive: bool, router_gone: bool = False) -> None:
         agent = self.keys.alive_agent_of(key)
         if agent is None or agent not in self.row:
             return
         if alive:
+            self.suspects.pop(agent, None)  # back after a router outage
             if agent not in self.alive and not self.frozen[self.row[agent]]:
                 self.alive.add(agent)
                 self._event(f"agent {agent} joined")
@@ -261,6 +278,9 @@ class Coordinator:
         self.alive.discard(agent)
         if (self.started and not self.finishing and self.stop is None and not self.frozen[self.row[agent]]
                 and agent not in self.reports):
+            if router_gone:  # the router died, maybe not the agent: wait for the reconnection
+                self.suspects.setdefault(agent, time.perf_counter())
+                return
             self._agent_lost(agent)
 
     def _agent_lost(self, agent: int) -> None:
@@ -485,7 +505,7 @@ class Coordinator:
                 if item[0] == SIGNAL_EVENT:
                     return  # (another) interrupt: stop waiting, write what we have
                 if item[0] == "alive":
-                    self._on_alive(item[1], item[2])
+                    self._on_alive(item[1], item[2], item[3])
                 elif item[0] == "report":
                     self._on_report(item[1], item[2])
             if not self.alive - set(self.reports):

@@ -14,6 +14,11 @@ from typing import TYPE_CHECKING, Any
 if TYPE_CHECKING:
     import zenoh
 
+#: A token that disappears while no router is reachable (the router died, not necessarily its
+#: owner) counts as gone only if it has not come back after this long (s): every client
+#: reconnects to a restarted router by itself and re-declares its tokens.
+ROUTER_OUTAGE_GRACE_S = 5.0
+
 #: ``on_change(key, alive)``: ``alive`` is True when the token appears, False when it goes.
 ChangeCallback = Callable[[str, bool], None]
 
@@ -36,6 +41,15 @@ def watch_tokens(session: zenoh.Session, key_expr: str, on_change: ChangeCallbac
         on_change(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
 
     return session.liveliness().declare_subscriber(key_expr, callback, history=True)
+
+
+def router_reachable(session: zenoh.Session) -> bool:
+    """Whether the session is connected to at least one router now.
+
+    When the router dies, every remote token is reported gone at once (the session cannot tell
+    that from every other process dying); by then this is already False.
+    """
+    return bool(session.info.routers_zid())
 
 
 def alive_tokens(session: zenoh.Session, key_expr: str, timeout_s: float = 1.0) -> set[str]:

@@ -43,6 +43,16 @@ class SessionOptions:
     listen: tuple[str, ...] = ()
     lease_ms: int = DEFAULT_LEASE_MS
     connect_timeout_s: float = DEFAULT_CONNECT_TIMEOUT_S
+    #: further configuration entries as (key, JSON text) pairs, e.g. credentials and access
+    #: control from :mod:`transport.security` (JSON text keeps the dataclass hashable)
+    extra: tuple[tuple[str, str], ...] = ()
+
+    def with_entries(self, entries: dict[str, Any]) -> SessionOptions:
+        """A copy with the configuration ``entries`` (key -> JSON value) added."""
+        import dataclasses
+
+        added = tuple((key, json.dumps(value)) for key, value in entries.items())
+        return dataclasses.replace(self, extra=self.extra + added)
 
     def to_json(self) -> dict[str, Any]:
         """The configuration entries (key -> JSON value) this session is opened with."""
@@ -61,6 +71,8 @@ class SessionOptions:
                 entries["connect/timeout_ms"] = max(1, round(1000 * self.connect_timeout_s))
                 entries["connect/retry"] = {"period_init_ms": 100, "period_max_ms": 1000,
                                             "period_increase_factor": 2}
+        for key, text in self.extra:
+            entries[key] = json.loads(text)
         return entries
 
 

@@ -1,0 +1,244 @@
+"""More process faults (beyond ``test_faults_processes.py``), with recordings on.
+
+* an agent SIGKILLed during a recorded ``formation run``: exit 3 naming agent and tick, no
+  orphan, and the recording that was written still passes ``rerun rrd verify``;
+* the coordinator SIGKILLed under ``formation run``: the agents leave, the launcher says what
+  happened and exits non-zero, no orphan, whatever recording exists still verifies;
+* an agent frozen (SIGSTOP) with ``on_agent_loss = "freeze"``: detected through the 1 s lease,
+  the run completes with that agent frozen, and the stopped process is cleaned up;
+* the router SIGKILLed and restarted on the same port during a real-time run: every process
+  reconnects and the run carries on to the end.
+
+Ports 57400-57999 (this file's range). Expected trajectories come from the reference simulator.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import random
+import re
+import signal
+import socket
+import subprocess
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from recording.merge import verify_recording
+from tests.distributed_support import (
+    TruthWatcher,
+    alive,
+    children,
+    find_child,
+    formation,
+    kill_quietly,
+    new_run_id,
+    reference,
+    stop,
+    summary,
+    trajectory,
+    wait_gone,
+    wait_port,
+    write_spec,
+)
+
+pytestmark = pytest.mark.slow
+
+PORTS = (57400, 57999)
+LONG = 20_000  # ticks: the run is always cut short
+
+
+def free_port() -> int:
+    for _ in range(500):
+        port = random.randint(*PORTS)
+        with socket.socket() as s:
+            try:
+                s.bind(("127.0.0.1", port))
+            except OSError:
+                continue
+            return port
+    raise RuntimeError(f"no free port in {PORTS}")
+
+
+def start_router(endpoint: str) -> subprocess.Popen[bytes]:
+    proc = subprocess.Popen(formation("router", "--listen", endpoint, "--quiet"))
+    wait_port(int(endpoint.rsplit(":", 1)[1]), proc)
+    return proc
+
+
+@contextlib.contextmanager
+def router() -> Iterator[str]:
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    proc = start_router(endpoint)
+    try:
+        yield endpoint
+    finally:
+        stop(proc)
+
+
+def start_run(spec: Path, out: Path, endpoint: str, run_id: str, *extra: str) -> subprocess.Popen[str]:
+    return subprocess.Popen(formation("run", str(spec), "--out", str(out), "--connect", endpoint, "--run-id", run_id,
+                                      "--quiet", *extra), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def descendants(pid: int) -> list[int]:
+    """Every process below ``pid`` (children, grandchildren, ...)."""
+    out: list[int] = []
+    todo = [pid]
+    while todo:
+        kids = children(todo.pop())
+        out += kids
+        todo += kids
+    return out
+
+
+def recordings(out: Path) -> list[Path]:
+    return sorted([*out.glob("recording.rrd"), *out.glob("parts/*.rrd")])
+
+
+def entities(path: Path) -> set[str]:
+    """The entity paths of the (single) recording in an ``.rrd`` file."""
+    import rerun as rr
+
+    reader = rr.chunk.RrdReader(path)
+    recording = reader.recordings()[0]
+    return {str(chunk.entity_path) for chunk in reader.stream(store=recording)}
+
+
+def test_sigkilled_agent_in_a_recorded_run_leaves_a_valid_recording(tmp_path: Path) -> None:
+    spec = write_spec(tmp_path, "rectangle_2d", ticks=LONG)
+    out = tmp_path / "out"
+    run_id = new_run_id("krec")
+    with router() as endpoint:
+        watcher = TruthWatcher(endpoint, run_id)
+        run = start_run(spec, out, endpoint, run_id)
+        try:
+            victim = find_child(run.pid, "--id", "3")
+            watcher.wait_tick(100)
+            kids = descendants(run.pid)
+            kill_quietly(victim)
+            _, err = run.communicate(timeout=90)
+        finally:
+            watcher.close()
+            stop(run)
+    assert run.returncode == 3, err
+    assert re.search(r"^formation: error: agent 3 lost at tick (\d+) \(on_agent_loss = 'abort'\)$", err, re.M), err
+    assert not wait_gone(kids, 5.0)
+    files = recordings(out)
+    # every part was merged, the dead agent's unfinished one included (salvaged), then removed
+    assert files == [out / "recording.rrd"]
+    assert "/world/agents/3/view" in entities(out / "recording.rrd")  # what agent 3 wrote before it died
+    for path in files:
+        verify_recording(path)  # raises RunError when `rerun rrd verify` fails
+    s = summary(out)
+    _, p, _ = trajectory(out)
+    assert p.shape[0] == s["ticks"] + 1
+    assert float(np.max(np.abs(p - reference(spec).p[: s["ticks"] + 1]))) < 1e-9
+
+
+def test_sigkilled_coordinator_under_run_stops_everything_with_a_message(tmp_path: Path) -> None:
+    spec = write_spec(tmp_path, "rectangle_2d", ticks=LONG)
+    out = tmp_path / "out"
+    run_id = new_run_id("kcoord")
+    with router() as endpoint:
+        watcher = TruthWatcher(endpoint, run_id)
+        run = start_run(spec, out, endpoint, run_id)
+        try:
+            coordinator = find_child(run.pid, "coordinator")
+            find_child(run.pid, "--id", "4")
+            watcher.wait_tick(100)
+            kids = descendants(run.pid)
+            killed_at = time.monotonic()
+            kill_quietly(coordinator)
+            _, err = run.communicate(timeout=60)
+            elapsed = time.monotonic() - killed_at
+        finally:
+            watcher.close()
+            stop(run)
+    assert run.returncode == 128 + signal.SIGKILL
+    assert elapsed < 10.0  # the agents notice (liveliness, 2 s grace) and leave
+    assert re.search(r"^formation: error: the coordinator \(pid \d+\) was killed by SIGKILL; the outputs so far "
+                     r"\(the last checkpoint\) are in ", err, re.M), err
+    assert not wait_gone(kids, 5.0)
+    for path in recordings(out):  # agent parts, if any, were closed properly or are still readable
+        verify_recording(path)
+    if (out / "trajectory.npz").exists():  # the last checkpoint (every 2 s) is a prefix of the reference
+        _, p, _ = trajectory(out)
+        assert float(np.max(np.abs(p - reference(spec).p[: p.shape[0]]))) < 1e-9
+
+
+def test_frozen_agent_with_freeze_policy_completes_and_is_cleaned_up(tmp_path: Path) -> None:
+    ticks = 900
+    spec = write_spec(tmp_path, "rectangle_2d", ticks=ticks, run={"on_agent_loss": "freeze"})
+    out = tmp_path / "out"
+    run_id = new_run_id("sfreeze")
+    with router() as endpoint:
+        watcher = TruthWatcher(endpoint, run_id)
+        run = start_run(spec, out, endpoint, run_id, "--no-record")
+        victim = -1
+        try:
+            victim = find_child(run.pid, "--id", "4")
+            watcher.wait_tick(100)
+            kids = descendants(run.pid)
+            kill_quietly(victim, signal.SIGSTOP)
+            stopped_at = time.monotonic()
+            _, err = run.communicate(timeout=120)
+        finally:
+            kill_quietly(victim, signal.SIGCONT)
+            watcher.close()
+            stop(run)
+    assert run.returncode == 0, err
+    assert re.search(r"agent 4 lost at tick \d+ \(on_agent_loss = 'freeze'\); frozen in place", err), err
+    s = summary(out)
+    assert (s["completed"], s["ticks"]) == (True, ticks)
+    k = s["lost_agents"]["4"]
+    assert 100 <= k < ticks
+    _, p, ids = trajectory(out)
+    row = list(ids).index(4)
+    assert np.all(p[k:, row] == p[k, row])
+    assert float(np.max(np.abs(p[: k + 1] - reference(spec).p[: k + 1]))) < 1e-9  # exact up to the loss
+    assert time.monotonic() - stopped_at < 60
+    assert not wait_gone(kids, 5.0)  # the stopped agent too (SIGTERM + SIGCONT by the launcher)
+    assert not alive(victim)
+
+
+def test_router_restart_during_a_realtime_run_carries_on(tmp_path: Path) -> None:
+    seconds, dt = 8.0, 0.02
+    # gentle gains and a speed limit: real-time control on stale data (an outage, a loaded
+    # machine) must not be what makes the run fail (the paper's gains go unstable with delay)
+    spec = write_spec(tmp_path, "rectangle_2d", ticks=1, run={"mode": "realtime", "dt": dt, "duration": seconds},
+                      control={"shape_gain": 0.05, "orientation_gain": 0.05, "max_speed": 0.5})
+    out = tmp_path / "out"
+    run_id = new_run_id("rrestart")
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    rtr = start_router(endpoint)
+    try:
+        run = start_run(spec, out, endpoint, run_id, "--no-record")
+        try:
+            find_child(run.pid, "--id", "4")
+            watcher = TruthWatcher(endpoint, run_id)
+            try:
+                watcher.wait_tick(100, timeout=60)
+            finally:
+                watcher.close()
+            kids = descendants(run.pid)
+            rtr.kill()
+            rtr.wait()
+            time.sleep(1.0)  # the router is down for a second
+            rtr = start_router(endpoint)
+            _, err = run.communicate(timeout=60)
+        finally:
+            stop(run)
+    finally:
+        stop(rtr)
+    assert run.returncode == 0, err
+    s = summary(out)
+    assert (s["completed"], s["status"], s["ticks"]) == (True, "completed", round(seconds / dt))
+    assert s["lost_agents"] == {}
+    for i in (1, 2, 3, 4):  # every agent reported at the end: each one reconnected
+        assert s["rejected_messages"][f"agent-{i}"] is not None
+        assert s["agents"][str(i)]["lost_readings"] > 0  # the outage was felt (queries unanswered)
+    assert not wait_gone(kids, 5.0)

@@ -1,0 +1,263 @@
+"""The per-run access-control policy and authentication, checked on real Zenoh sessions.
+
+A router opened with :func:`transport.security.router_entries` and clients logging in with the
+run's credentials, all on loopback in this process. Expected behaviour comes from the issue's
+rules (each agent publishes only on its own keys and queries only its neighbours; only the
+coordinator publishes the truth feed and receives commands), not from the policy's code.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import random
+import socket
+import stat
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from formation.errors import UsageError
+from transport import security
+from transport.keys import KeySpace
+
+zenoh = pytest.importorskip("zenoh")
+
+PORTS = (57400, 57999)
+#: The rectangle's neighbour sets (edges 1-2, 1-3, 1-4, 2-3, 3-4).
+NEIGHBOURS = {1: (2, 3, 4), 2: (1, 3), 3: (1, 2, 4), 4: (1, 3)}
+SETTLE_S = 0.4
+
+
+def free_port() -> int:
+    for _ in range(500):
+        port = random.randint(*PORTS)
+        with socket.socket() as s:
+            try:
+                s.bind(("127.0.0.1", port))
+            except OSError:
+                continue
+            return port
+    raise RuntimeError("no free port")
+
+
+def config(mode: str, entries: dict[str, Any]) -> Any:
+    c = zenoh.Config()
+    c.insert_json5("mode", json.dumps(mode))
+    c.insert_json5("scouting/multicast/enabled", "false")
+    for key, value in entries.items():
+        c.insert_json5(key, json.dumps(value))
+    return c
+
+
+@pytest.fixture
+def secured(tmp_path: Path) -> Iterator[tuple[KeySpace, str, security.RunSecurity]]:
+    """A router enforcing the run's policy; yields (keys, endpoint, the run's secret files)."""
+    keys = KeySpace(f"acl-{os.getpid()}-{random.randint(0, 10**6)}")
+    files = security.write_run_security(tmp_path / "secrets", keys, NEIGHBOURS)
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    entries = security.load_entries(files.router_config)
+    with zenoh.open(config("router", {"listen/endpoints": [endpoint], **entries})):
+        yield keys, endpoint, files
+
+
+def login(endpoint: str, files: security.RunSecurity, user: str) -> Any:
+    name, password = security.load_credentials(files.credentials_of(user))
+    assert name == user
+    return zenoh.open(config("client", {"connect/endpoints": [endpoint], **security.client_entries(name, password)}))
+
+
+class Inbox:
+    """Collects the payloads of a callback subscriber (thread-safe)."""
+
+    def __init__(self) -> None:
+        self.items: list[bytes] = []
+        self.lock = threading.Lock()
+
+    def __call__(self, sample: Any) -> None:
+        with self.lock:
+            self.items.append(sample.payload.to_bytes())
+
+
+def replies(session: Any, selector: str) -> list[bytes]:
+    return [r.ok.payload.to_bytes() for r in session.get(selector, timeout=1.0) if r.ok is not None]
+
+
+def test_files_are_private_and_credentials_distinct(tmp_path: Path) -> None:
+    files = security.write_run_security(tmp_path / "s", KeySpace("run1"), NEIGHBOURS)
+    assert stat.S_IMODE(files.directory.stat().st_mode) == 0o700
+    written = [files.dictionary, files.router_config, *files.credentials.values()]
+    assert sorted(files.credentials) == ["agent-1", "agent-2", "agent-3", "agent-4", "coordinator"]
+    for path in written:
+        assert stat.S_IMODE(path.stat().st_mode) == 0o600, path
+    lines = files.dictionary.read_text().splitlines()
+    users = dict(line.split(":") for line in lines)
+    assert len(set(users.values())) == 5
+    assert all(len(p) == 32 for p in users.values())
+    for user, path in files.credentials.items():
+        assert security.load_credentials(path) == (user, users[user])
+    with pytest.raises(FileExistsError):  # never overwrite (or follow a planted file)
+        security.write_private(files.dictionary, "x")
+    again = security.write_run_security(tmp_path / "t", KeySpace("run1"), NEIGHBOURS)
+    assert again.dictionary.read_text() != files.dictionary.read_text()  # fresh per run
+
+
+@pytest.mark.parametrize(("text", "match"), [
+    ("nope", r"^--credentials: .*x\.json is not JSON"),
+    ('["a"]', r"^--credentials: .*: expected a JSON object"),
+    ('{"user": "a"}', r"^--credentials: .*: field 'password' must be a non-empty string"),
+    ('{"user": "a:b", "password": "p"}', r"^--credentials: .*: field 'user' must be"),
+])
+def test_bad_credentials_file_is_a_one_line_usage_error(tmp_path: Path, text: str, match: str) -> None:
+    path = tmp_path / "x.json"
+    path.write_text(text)
+    with pytest.raises(UsageError, match=match):
+        security.load_credentials(path)
+
+
+def test_missing_credentials_file(tmp_path: Path) -> None:
+    with pytest.raises(UsageError, match=r"^--credentials: cannot read .*missing\.json: No such file"):
+        security.load_credentials(tmp_path / "missing.json")
+
+
+def test_no_or_wrong_credentials_cannot_connect(secured: tuple[KeySpace, str, security.RunSecurity]) -> None:
+    _keys, endpoint, files = secured
+    with pytest.raises(zenoh.ZError, match=r"^Unable to connect"):
+        zenoh.open(config("client", {"connect/endpoints": [endpoint]}))
+    with pytest.raises(zenoh.ZError, match=r"^Unable to connect"):
+        zenoh.open(config("client", {"connect/endpoints": [endpoint],
+                                     **security.client_entries("agent-3", "0" * 32)}))
+    with login(endpoint, files, "agent-3") as s:  # the genuine password does connect
+        assert len(s.info.routers_zid()) == 1
+
+
+def test_policy_allows_the_protocol_and_refuses_everything_else(
+        secured: tuple[KeySpace, str, security.RunSecurity]) -> None:
+    keys, endpoint, files = secured
+    with contextlib.ExitStack() as stack:
+        coord = stack.enter_context(login(endpoint, files, "coordinator"))
+        agents = {i: stack.enter_context(login(endpoint, files, f"agent-{i}")) for i in NEIGHBOURS}
+        commands, truth3, truth3_by_1, all_truths_by_2, control_by_2 = (Inbox() for _ in range(5))
+        coord.declare_subscriber(keys.all_commands, commands)
+        agents[3].declare_subscriber(f"{keys.truth(3)}/**", truth3)
+        agents[1].declare_subscriber(keys.truth(3), truth3_by_1)  # not agent 1's feed
+        agents[2].declare_subscriber(f"{keys.prefix}/truth/**", all_truths_by_2)  # a superset of its feed
+        agents[2].declare_subscriber(keys.control, control_by_2)
+        for i, s in agents.items():  # every agent serves its own position
+            s.declare_queryable(keys.position(i), lambda q, i=i: (q.reply(q.key_expr, f"real-{i}".encode()), q.drop()))
+        # agent 4 tries to impersonate agent 2's queryable
+        agents[4].declare_queryable(keys.position(2), lambda q: (q.reply(q.key_expr, b"forged-2"), q.drop()))
+        time.sleep(SETTLE_S)
+
+        # declared publishers, as the processes use (they send only to subscribers they know of)
+        coord.declare_publisher(keys.truth(3)).put(b"truth-3")
+        coord.declare_publisher(keys.control).put(b"control")
+        agents[3].declare_publisher(keys.command(3)).put(b"cmd-3-by-3")
+        agents[4].declare_publisher(keys.command(3)).put(b"cmd-3-by-4")  # forged command for agent 3
+        agents[4].put(keys.truth(3), b"truth-3-by-4")  # forged truth
+        agents[4].declare_publisher(keys.control).put(b"control-by-4")  # forged end of run
+        time.sleep(SETTLE_S)
+        assert commands.items == [b"cmd-3-by-3"]
+        assert truth3.items == [b"truth-3"]
+        assert truth3_by_1.items == []
+        assert all_truths_by_2.items == []
+        assert control_by_2.items == [b"control"]
+
+        assert replies(agents[1], keys.position(2)) == [b"real-2"]  # the forger's reply is dropped
+        querier = agents[1].declare_querier(keys.position(3), timeout=1.0)  # as the agents ask
+        assert [r.ok.payload.to_bytes() for r in querier.get(parameters="tick=1") if r.ok] == [b"real-3"]
+        assert replies(agents[3], keys.position(2)) == [b"real-2"]
+        assert replies(agents[4], keys.position(1)) == [b"real-1"]
+        # 2 is not a neighbour of 4: the query never leaves (only its own forged queryable, in the
+        # same session, answers: session-local traffic does not pass the router)
+        assert replies(agents[4], keys.position(2)) == [b"forged-2"]
+        assert replies(agents[2], keys.position(4)) == []  # 4 is not a neighbour of 2
+        assert replies(coord, keys.position(1)) == []
+
+
+def test_liveliness_only_of_the_right_processes(secured: tuple[KeySpace, str, security.RunSecurity]) -> None:
+    keys, endpoint, files = secured
+    with contextlib.ExitStack() as stack:
+        coord = stack.enter_context(login(endpoint, files, "coordinator"))
+        a1 = stack.enter_context(login(endpoint, files, "agent-1"))
+        a4 = stack.enter_context(login(endpoint, files, "agent-4"))
+        seen: list[tuple[str, bool]] = []
+        seen_by_1: list[tuple[str, bool]] = []
+        coord.liveliness().declare_subscriber(
+            keys.alive_agents, lambda s: seen.append((str(s.key_expr), s.kind == zenoh.SampleKind.PUT)), history=True)
+        tokens = [a1.liveliness().declare_token(keys.alive_agent(1)),
+                  a4.liveliness().declare_token(keys.alive_agent(3)),  # agent 4 pretends agent 3 is up
+                  a4.liveliness().declare_token(keys.alive_coordinator)]  # ... and to be the coordinator
+        a1.liveliness().declare_subscriber(
+            keys.alive_coordinator, lambda s: seen_by_1.append((str(s.key_expr), s.kind == zenoh.SampleKind.PUT)),
+            history=True)
+        time.sleep(SETTLE_S)
+        assert seen_by_1 == []  # the forged coordinator token never arrives
+        token = coord.liveliness().declare_token(keys.alive_coordinator)
+        time.sleep(SETTLE_S)
+        assert seen == [(keys.alive_agent(1), True)]
+        assert seen_by_1 == [(keys.alive_coordinator, True)]
+        alive = {str(r.ok.key_expr) for r in coord.liveliness().get(keys.alive_agents, timeout=1.0) if r.ok}
+        assert alive == {keys.alive_agent(1)}
+        del tokens, token
+
+
+def make_certificates(d: Path) -> security.TlsFiles:
+    """A throw-away CA and a router certificate for localhost / 127.0.0.1 (openssl CLI)."""
+    import shutil
+    import subprocess
+
+    if shutil.which("openssl") is None:
+        pytest.skip("no openssl CLI to make test certificates")
+
+    def run(*args: str) -> None:
+        subprocess.run(["openssl", *args], check=True, capture_output=True, cwd=d)
+
+    ec = ["-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:P-256", "-nodes"]
+    run("req", "-x509", *ec, "-keyout", "ca.key", "-out", "ca.pem", "-days", "2", "-subj", "/CN=formation-test-ca")
+    run("req", *ec, "-keyout", "router.key", "-out", "router.csr", "-subj", "/CN=localhost")
+    (d / "ext.cnf").write_text("subjectAltName=DNS:localhost,IP:127.0.0.1\n")
+    run("x509", "-req", "-in", "router.csr", "-CA", "ca.pem", "-CAkey", "ca.key", "-CAcreateserial",
+        "-out", "router.pem", "-days", "2", "-extfile", "ext.cnf")
+    return security.TlsFiles(d / "ca.pem", d / "router.pem", d / "router.key")
+
+
+def test_tls_with_credentials_and_policy(tmp_path: Path) -> None:
+    tls = make_certificates(tmp_path)
+    tls.check(for_router=True)
+    keys = KeySpace("tls-run")
+    files = security.write_run_security(tmp_path / "secrets", keys, NEIGHBOURS, tls)
+    endpoint = f"tls/localhost:{free_port()}"
+    with zenoh.open(config("router", {"listen/endpoints": [endpoint], **security.load_entries(files.router_config)})):
+        user, password = security.load_credentials(files.credentials_of("agent-2"))
+        no_ca = security.client_entries(user, password)
+        with pytest.raises(zenoh.ZError, match=r"^Unable to connect"):  # the router's certificate is not trusted
+            zenoh.open(config("client", {"connect/endpoints": [endpoint], **no_ca}))
+        entries = {"connect/endpoints": [endpoint], **security.client_entries(user, password, tls)}
+        c_user, c_password = security.load_credentials(files.credentials_of("coordinator"))
+        coord_entries = {"connect/endpoints": [endpoint], **security.client_entries(c_user, c_password, tls)}
+        with zenoh.open(config("client", entries)) as agent, zenoh.open(config("client", coord_entries)) as coord:
+            inbox = Inbox()
+            agent.declare_subscriber(f"{keys.truth(2)}/**", inbox)
+            time.sleep(SETTLE_S)
+            coord.put(keys.truth(2), b"over tls")
+            coord.put(keys.truth(3), b"not for agent 2")
+            time.sleep(SETTLE_S)
+            assert inbox.items == [b"over tls"]
+
+
+def test_tls_files_must_exist(tmp_path: Path) -> None:
+    with pytest.raises(UsageError, match=r"^--tls-certificate: expected a PEM file, got nothing$"):
+        security.TlsFiles(_touch(tmp_path / "ca.pem")).check(for_router=True)
+    with pytest.raises(UsageError, match=r"^--tls-ca: expected a PEM file, got .*nope\.pem$"):
+        security.TlsFiles(tmp_path / "nope.pem").check(for_router=False)
+
+
+def _touch(path: Path) -> Path:
+    path.write_text("")
+    return path
