@@ -154,7 +154,7 @@ def cmd_router(args: argparse.Namespace) -> int:
 
 def cmd_coordinator(args: argparse.Namespace) -> int:
     from formation.commands import load_and_analyse, positive_int
-    from formation.outputs import prepare_out_dir
+    from formation.outputs import prepare_out_dir, write_spec_copy
     from transport.keys import KeySpace
     from transport.session import client_options
 
@@ -165,6 +165,7 @@ def cmd_coordinator(args: argparse.Namespace) -> int:
     options = secure_options(client_options(args.connect, args.listen, args.lease_ms, args.connect_timeout), args)
     spec, analysis = load_and_analyse(args.spec)
     out = prepare_out_dir(args.out)
+    write_spec_copy(out, args.spec)  # the output directory is self-contained (formation plot DIR)
     from coordinator.world import CoordinatorConfig, run_coordinator
 
     config = CoordinatorConfig(

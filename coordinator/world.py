@@ -26,6 +26,7 @@ import queue
 import signal
 import socket
 import sys
+import threading
 import time
 import traceback
 from dataclasses import dataclass, field
@@ -63,6 +64,10 @@ CHECKPOINT_S = 2.0
 REPORT_WAIT_S = 3.0
 #: Re-send the end message to agents that have not reported after this long (s).
 REPORT_RESEND_S = 0.5
+#: Through a router, a token that went is an agent lost only if still gone after this (s) ...
+LOSS_CONFIRM_S = 0.3
+#: ... unless the router was unreachable at about that time (s of slack between the two events).
+OUTAGE_SLACK_S = 0.1
 #: A state beyond this (m) is treated as diverged (the wire format rejects larger values).
 STATE_LIMIT = codec.VALUE_LIMIT
 
@@ -150,6 +155,7 @@ class Coordinator:
         self.agent_counts: dict[int, tuple[int, int]] = {}  # agent -> (stale, lost) readings so far
         self.last_latency_ms: dict[int, float] = {}
         self.had_router = False  # connected to a router at start (client of `formation router`)
+        self.last_outage = -1e9  # perf_counter() when no router was last seen reachable
         self.suspects: dict[int, float] = {}  # agent -> perf_counter() its token went while no router was reachable
 
     # ------------------------------------------------------------------ plumbing
@@ -181,6 +187,10 @@ class Coordinator:
         router_gone = not alive and self.had_router and not router_reachable(self.session)
         self.events.put(("alive", key, alive, router_gone))
         self.waker.wake()
+        if not alive and self.had_router:  # decide after LOSS_CONFIRM_S (router outage or not?)
+            timer = threading.Timer(LOSS_CONFIRM_S, self.waker.wake)
+            timer.daemon = True
+            timer.start()
 
     def _events(self) -> None:
         """Handle the queued rare events (liveliness changes, reports, signals)."""
@@ -201,10 +211,21 @@ class Coordinator:
                 self.stop = _Stop("interrupted", f"interrupted by {name} at tick {self.k}", 128 + int(item[1]))
 
     def _check_suspects(self) -> None:
-        """Agents whose token went during a router outage and did not come back in time are lost."""
+        """Decide on agents whose token went while connected through a router.
+
+        When the router dies every token is reported gone at once, and the session may notice
+        that it lost its router only a moment later. So a token that went is a lost agent only
+        if it is still gone ``LOSS_CONFIRM_S`` later with the router reachable all along, or
+        ``ROUTER_OUTAGE_GRACE_S`` after the router was last seen unreachable (every client
+        reconnects to a restarted router by itself and declares its tokens again).
+        """
         now = time.perf_counter()
+        if not router_reachable(self.session):
+            self.last_outage = now
         for agent, since in list(self.suspects.items()):
-            if now - since >= ROUTER_OUTAGE_GRACE_S:
+            outage = self.last_outage >= since - OUTAGE_SLACK_S
+            deadline = self.last_outage + ROUTER_OUTAGE_GRACE_S if outage else since + LOSS_CONFIRM_S
+            if now >= deadline:
                 del self.suspects[agent]
                 if self.stop is None and not self.finishing and not self.frozen[self.row[agent]]:
                     self._agent_lost(agent)
@@ -278,8 +299,11 @@ class Coordinator:
         self.alive.discard(agent)
         if (self.started and not self.finishing and self.stop is None and not self.frozen[self.row[agent]]
                 and agent not in self.reports):
-            if router_gone:  # the router died, maybe not the agent: wait for the reconnection
-                self.suspects.setdefault(agent, time.perf_counter())
+            if self.had_router:  # the agent, or the router? (see _check_suspects)
+                now = time.perf_counter()
+                if router_gone:
+                    self.last_outage = now
+                self.suspects.setdefault(agent, now)
                 return
             self._agent_lost(agent)
 
@@ -565,6 +589,7 @@ class Coordinator:
         reports = self.reports
         ticks = max(self.k, 1)
         summary.update({
+            "spec_path": str(Path(a.model.spec.source).resolve()) if a.model.spec.source else None,
             "mode": self.mode,
             "run_id": self.keys.run_id,
             "completed": completed,
