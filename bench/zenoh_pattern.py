@@ -35,6 +35,7 @@ The last stdout line is JSON: {"agents":..,"ticks":..,"ticks_per_s":..,...}.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import os
@@ -139,10 +140,8 @@ class StopFlag:
 
     def wake(self) -> None:
         for fn in self._wakers:
-            try:
+            with contextlib.suppress(Exception):  # session may already be closed
                 fn()
-            except Exception:            # session may already be closed
-                pass
 
     def is_set(self) -> bool:
         return self.event.is_set()
@@ -395,7 +394,8 @@ class InboxAgent(AgentBase):
         inbox: queue.Queue = queue.Queue()
         put = inbox.put
         ind = self.args.indirect
-        cb = (lambda f, d=None: zenoh.handlers.Callback(f, d, indirect=ind))
+        def cb(f, d=None):
+            return zenoh.handlers.Callback(f, d, indirect=ind)
         s.declare_subscriber(self.K["truth"](self.i), cb(lambda smp: put(("t", smp.payload.to_bytes()))))
         s.declare_queryable(self.pos_key, cb(lambda q: put(("q", q))))
         cmd_pub = s.declare_publisher(self.K["cmd"](self.i),
@@ -614,19 +614,15 @@ def stop_all(procs: list[subprocess.Popen], grace: float = 5.0, term_grace: floa
     """Let children exit (grace), then SIGTERM (term_grace), then SIGKILL. Always reaps."""
     deadline = time.monotonic() + grace
     for p in procs:
-        try:
+        with contextlib.suppress(subprocess.TimeoutExpired):
             p.wait(max(0.0, deadline - time.monotonic()))
-        except subprocess.TimeoutExpired:
-            pass
     for p in procs:
         if p.poll() is None:
             p.terminate()
     deadline = time.monotonic() + term_grace
     for p in procs:
-        try:
+        with contextlib.suppress(subprocess.TimeoutExpired):
             p.wait(max(0.0, deadline - time.monotonic()))
-        except subprocess.TimeoutExpired:
-            pass
     for p in procs:
         if p.poll() is None:
             p.kill()

@@ -199,8 +199,8 @@ def realise(
     Levenberg-Marquardt (sparse, :func:`_levenberg_marquardt`) on the residuals
     ``(|z_k|^2 - d_k^2) / (2 d_k)`` (~ ``|z_k| - d_k`` near a solution) and ``z_o - v_o`` (only
     edge terms, so ``J^T J`` stays as sparse as the graph; the free translations are handled by
-    the damping and the centroid is then moved to that of ``start``); first from ``start`` (so the realisation found is the one
-    the initial formation is near), then from random starts. Returns the best configuration
+    the damping and the centroid is then moved to that of ``start``); first from ``start`` (so the
+    realisation found is the one the initial formation is near), then from random starts. Returns the best configuration
     found; ``residual <= tol * scale`` means the constraints are realisable.
     """
     n, d = start.shape
