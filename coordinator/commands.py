@@ -84,6 +84,9 @@ def register(sub: Any) -> None:
     p.add_argument("--no-record", action="store_true", help="do not write recording.rrd")
     p.add_argument("--quiet", action="store_true", help="no progress bar and no summary table")
     p.add_argument("--spawn", action="store_true", help="open a live Rerun viewer and stream the run to it")
+    p.add_argument("--viewer", metavar="URL", default=None,
+                   help="stream the run to a running Rerun viewer, e.g. rerun+http://127.0.0.1:9876/proxy "
+                        "(--connect is the Zenoh router's endpoint)")
     p.add_argument("--keep-parts", action="store_true", help="keep the per-process recording parts after merging")
     p.add_argument("--wait-agents", type=float, default=60.0, metavar="SECONDS",
                    help="how long the coordinator waits for every agent to come up (default 60)")
@@ -214,9 +217,13 @@ def cmd_run(args: argparse.Namespace) -> int:
     record = not args.no_record
     if args.spawn and not record:
         raise UsageError("--spawn: needs recording (drop --no-record)")
+    if args.viewer is not None and not record:
+        raise UsageError("--viewer: needs recording (drop --no-record)")
+    if args.viewer is not None and args.spawn:
+        raise UsageError("--viewer: give either --viewer URL or --spawn, not both")
     import uuid
 
-    live_url = spawn_live_viewer() if args.spawn else None
+    live_url = spawn_live_viewer() if args.spawn else args.viewer
     launcher = Launcher(
         spec_path=str(Path(args.spec)), out_dir=out, run_id=run_id, mode=args.mode or spec.run.mode,
         connect=args.connect, port=args.port, record=record, recording_id=str(uuid.uuid4()) if record else None,
