@@ -171,8 +171,8 @@ class AgentProcess:
         self.cpu_start = time.thread_time()
         self.coordinator_seen = False
         self.coordinator_gone_at: float | None = None
-        self.coordinator_grace = COORDINATOR_GRACE_S
         self.had_router = False
+        self.last_outage = -1e9  # time.monotonic() when no router was last seen reachable
         self.ended: str | None = None
 
     # ------------------------------------------------------------------ set-up and tear-down
@@ -255,8 +255,8 @@ class AgentProcess:
                     self.coordinator_gone_at = None
                 elif self.coordinator_seen:
                     self.coordinator_gone_at = time.monotonic()
-                    # the router died (not necessarily the coordinator): give it time to come back
-                    self.coordinator_grace = ROUTER_OUTAGE_GRACE_S if item[2] else COORDINATOR_GRACE_S
+                    if item[2]:
+                        self.last_outage = self.coordinator_gone_at
             elif kind == SIGNAL_EVENT:
                 raise _Exit(0 if self.ended == "end" else 128 + int(item[1]))
         now = time.monotonic()
@@ -266,7 +266,11 @@ class AgentProcess:
             raise _Exit(4, f"agent {self.id}: no coordinator for run {self.keys.run_id!r} within "
                            f"{self.config.wait_coordinator_s:g} s")
         gone = self.coordinator_gone_at
-        if gone is not None and now - gone >= self.coordinator_grace:
+        if gone is not None and self.had_router and not router_reachable(self.session):
+            self.last_outage = now  # the router died (not necessarily the coordinator): it may come back
+        outage = gone is not None and self.last_outage >= gone - 0.1
+        if gone is not None and now >= (self.last_outage + ROUTER_OUTAGE_GRACE_S if outage
+                                        else gone + COORDINATOR_GRACE_S):
             raise _Exit(4, f"agent {self.id}: the coordinator of run {self.keys.run_id!r} was lost at tick "
                            f"{max(self.newest, 0)}; stopping")
 
