@@ -6,15 +6,16 @@ import argparse
 import json
 import sys
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from formation.analysis import Analysis, analyse, format_report
 from formation.errors import SpecError, UsageError
-from formation.metrics import summarise
 from formation.outputs import prepare_out_dir, write_spec_copy, write_summary, write_trajectory
 from formation.spec import FormationSpec, load_spec
+
+if TYPE_CHECKING:  # the analysis pulls in scipy: every CLI process (one per agent) would pay for it
+    from formation.analysis import Analysis
 
 
 def register(sub: Any) -> None:
@@ -40,6 +41,8 @@ def register(sub: Any) -> None:
 
 def load_and_analyse(path: str) -> tuple[FormationSpec, Analysis]:
     """Parse and analyse a spec, raising SpecError/IllPosedError attributed to the file."""
+    from formation.analysis import analyse
+
     spec = load_spec(path)
     try:
         return spec, analyse(spec)
@@ -48,6 +51,8 @@ def load_and_analyse(path: str) -> tuple[FormationSpec, Analysis]:
 
 
 def cmd_check(args: argparse.Namespace) -> int:
+    from formation.analysis import format_report
+
     _, analysis = load_and_analyse(args.spec)
     if args.json:
         print(json.dumps(analysis.to_dict(), indent=2))
@@ -66,6 +71,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     positive_int(args.stride, "--stride")
     spec, analysis = load_and_analyse(args.spec)
     out = prepare_out_dir(args.out)
+    from formation.metrics import summarise
     from formation.progress import TickProgress
     from formation.reference import simulate
 
