@@ -32,17 +32,17 @@ from tests.tomlwriter import dumps
 PORT_RANGE = (17400, 17999)
 
 
-def free_port() -> int:
-    """A free loopback TCP port in this helper's range."""
+def free_port(ports: tuple[int, int] = PORT_RANGE) -> int:
+    """A free loopback TCP port in ``ports`` (each test file keeps to its own range)."""
     for _ in range(500):
-        port = random.randint(*PORT_RANGE)
+        port = random.randint(*ports)
         with socket.socket() as s:
             try:
                 s.bind(("127.0.0.1", port))
             except OSError:
                 continue
             return port
-    raise RuntimeError("no free port in 17400-17999")
+    raise RuntimeError(f"no free port in {ports[0]}-{ports[1]}")
 
 
 def new_run_id(tag: str) -> str:

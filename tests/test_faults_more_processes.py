@@ -15,10 +15,8 @@ Ports 57400-57999 (this file's range). Expected trajectories come from the refer
 from __future__ import annotations
 
 import contextlib
-import random
 import re
 import signal
-import socket
 import subprocess
 import time
 from collections.abc import Iterator
@@ -44,6 +42,7 @@ from tests.distributed_support import (
     wait_port,
     write_spec,
 )
+from tests.distributed_support import free_port as shared_free_port
 
 pytestmark = pytest.mark.slow
 
@@ -52,15 +51,7 @@ LONG = 20_000  # ticks: the run is always cut short
 
 
 def free_port() -> int:
-    for _ in range(500):
-        port = random.randint(*PORTS)
-        with socket.socket() as s:
-            try:
-                s.bind(("127.0.0.1", port))
-            except OSError:
-                continue
-            return port
-    raise RuntimeError(f"no free port in {PORTS}")
+    return shared_free_port(PORTS)
 
 
 def start_router(endpoint: str) -> subprocess.Popen[bytes]:

@@ -38,6 +38,7 @@ from tests.distributed_support import (
     wait_port,
     write_spec,
 )
+from tests.distributed_support import free_port as shared_free_port
 from transport.keys import KeySpace
 from transport.session import client_options, open_session
 
@@ -52,17 +53,7 @@ IDS = (1, 2, 3, 4)
 
 
 def free_port() -> int:
-    import socket
-
-    for _ in range(500):
-        port = random.randint(*PORTS)
-        with socket.socket() as s:
-            try:
-                s.bind(("127.0.0.1", port))
-            except OSError:
-                continue
-            return port
-    raise RuntimeError(f"no free port in {PORTS}")
+    return shared_free_port(PORTS)
 
 
 @contextlib.contextmanager

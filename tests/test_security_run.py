@@ -14,8 +14,6 @@ rogue's subscribers received nothing and its queryable was never asked.
 from __future__ import annotations
 
 import json
-import random
-import socket
 import stat
 import subprocess
 import threading
@@ -40,6 +38,7 @@ from tests.distributed_support import (
     wait_gone,
     write_spec,
 )
+from tests.distributed_support import free_port as shared_free_port
 from transport.keys import KeySpace
 
 pytestmark = pytest.mark.slow
@@ -50,15 +49,7 @@ TICKS = 900
 
 
 def free_port() -> int:
-    for _ in range(500):
-        port = random.randint(*PORTS)
-        with socket.socket() as s:
-            try:
-                s.bind(("127.0.0.1", port))
-            except OSError:
-                continue
-            return port
-    raise RuntimeError(f"no free port in {PORTS}")
+    return shared_free_port(PORTS)
 
 
 def config(endpoint: str, creds: dict[str, str] | None) -> Any:
