@@ -31,9 +31,17 @@ def add_session_flags(p: argparse.ArgumentParser) -> None:
                    help=f"keep trying to reach the router this long (default {DEFAULT_CONNECT_TIMEOUT_S:g})")
     p.add_argument("--credentials", metavar="FILE",
                    help="log in to a secured router with the user and password in FILE (JSON {\"user\": ..., "
-                        "\"password\": ...}, mode 0600; formation run --secure writes one per process)")
+                        "\"password\": ...}, mode 0600; formation run --secure and formation secrets write one "
+                        "per process)")
     p.add_argument("--tls-ca", metavar="FILE",
                    help="CA certificate (PEM) that signed the router's TLS certificate (for tls/ endpoints)")
+
+
+def add_router_tls_flags(p: argparse.ArgumentParser, prefix: str = "") -> None:
+    """``--tls-ca``/``--tls-certificate``/``--tls-key``: the PEM files of a router's TLS links."""
+    p.add_argument("--tls-ca", metavar="FILE", help=f"{prefix}CA certificate (PEM) that signed --tls-certificate")
+    p.add_argument("--tls-certificate", metavar="FILE", help=f"{prefix}the router's TLS certificate (PEM)")
+    p.add_argument("--tls-key", metavar="FILE", help=f"{prefix}the router's TLS private key (PEM)")
 
 
 def secure_options(options: SessionOptions, args: argparse.Namespace) -> SessionOptions:
@@ -96,9 +104,7 @@ def register(sub: Any) -> None:
                    help="per-run credentials for every process and an access-control policy on the run's router: "
                         "each agent may publish only its own keys and query only its neighbours, only the "
                         "coordinator publishes the truth feed and receives commands (see docs/failure-modes.md)")
-    p.add_argument("--tls-ca", metavar="FILE", help="with --secure: CA certificate (PEM) that signed --tls-certificate")
-    p.add_argument("--tls-certificate", metavar="FILE", help="with --secure: the router's TLS certificate (PEM)")
-    p.add_argument("--tls-key", metavar="FILE", help="with --secure: the router's TLS private key (PEM)")
+    add_router_tls_flags(p, "with --secure: ")
     p.set_defaults(handler=cmd_run)
 
     p = sub.add_parser("router", help="run a Zenoh router (plain Python) until SIGINT/SIGTERM",
@@ -113,7 +119,8 @@ def register(sub: Any) -> None:
     p.add_argument("--quiet", action="store_true", help="do not print the listening line")
     p.add_argument("--security-config", metavar="FILE",
                    help="JSON object of extra Zenoh configuration entries (user/password dictionary, access "
-                        "control, TLS), as written by formation run --secure")
+                        "control, TLS), as written by formation run --secure or formation secrets (DIR/router/"
+                        "security.json; relative paths in it are relative to FILE's directory)")
     p.set_defaults(handler=cmd_router)
 
     p = sub.add_parser(
@@ -184,25 +191,20 @@ def _run_tls(args: argparse.Namespace) -> Any:
     """The TLS files of ``formation run --secure`` (None without TLS); UsageError when inconsistent."""
     if args.secure and args.connect:
         raise UsageError("--secure: the run's credentials are made for its own router; drop --connect")
-    given = [args.tls_ca, args.tls_certificate, args.tls_key]
-    if not any(given):
+    if not any((args.tls_ca, args.tls_certificate, args.tls_key)):
         return None
     if not args.secure:
         raise UsageError("--tls-ca/--tls-certificate/--tls-key: only with --secure")
-    from transport.security import TlsFiles
+    from transport.security import tls_from_flags
 
-    for flag, value in zip(("--tls-ca", "--tls-certificate", "--tls-key"), given, strict=True):
-        if not value:
-            raise UsageError(f"{flag}: expected a PEM file, got nothing (TLS needs all three files)")
-    tls = TlsFiles(Path(args.tls_ca).resolve(), Path(args.tls_certificate).resolve(), Path(args.tls_key).resolve())
-    tls.check(for_router=True)
-    return tls
+    return tls_from_flags(args.tls_ca, args.tls_certificate, args.tls_key)
 
 
 def cmd_run(args: argparse.Namespace) -> int:
     from coordinator.launcher import Launcher, check_port, merge_parts, new_run_id, spawn_live_viewer
     from formation.commands import load_and_analyse
     from formation.outputs import prepare_out_dir
+    from transport.security import run_neighbours
     from transport.session import check_endpoint, check_lease
 
     run_id = check_run_id(args.run_id) if args.run_id else new_run_id()
@@ -229,7 +231,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         connect=args.connect, port=args.port, record=record, recording_id=str(uuid.uuid4()) if record else None,
         quiet=args.quiet, wait_agents_s=args.wait_agents, lease_ms=args.lease_ms, agent_ids=spec.ids,
         live_url=live_url, secure=args.secure, tls=tls,
-        neighbours={i: tuple(_analysis.model.neighbourhood(i).ids) for i in spec.ids} if args.secure else {},
+        neighbours=run_neighbours(_analysis.model) if args.secure else {},
     )
     code = launcher.run()
     if record:

@@ -166,7 +166,8 @@ class Launcher:
         if self.secrets is None:
             return []
         args = ["--credentials", str(self.secrets.credentials_of(user))]
-        return args + (["--tls-ca", str(self.tls.ca_certificate)] if self.tls is not None else [])
+        ca = self.secrets.tls_ca_of(user)
+        return args + (["--tls-ca", str(ca)] if ca is not None else [])
 
     def _piece_args(self, endpoint: str) -> list[str]:
         args = ["--connect", endpoint, "--run-id", self.run_id, "--lease-ms", str(self.lease_ms)]

@@ -1,4 +1,5 @@
-"""``formation compose``: print (or write) a docker-compose file for a spec."""
+"""``formation compose``: print (or write) a docker-compose file for a spec; ``formation secrets``:
+write one run's credentials and access-control policy (the compose file's secure profile)."""
 
 from __future__ import annotations
 
@@ -12,6 +13,8 @@ from formation.errors import UsageError
 
 
 def register(sub: Any) -> None:
+    from coordinator.commands import add_router_tls_flags
+
     p = sub.add_parser(
         "compose", help="print a docker-compose file for a spec (router, coordinator, one container per agent)",
         description="Print a docker-compose file that runs SPEC as containers: a Zenoh router, the "
@@ -31,7 +34,36 @@ def register(sub: Any) -> None:
                    help="let the coordinator and the agents stream live to the viewer service (start it first)")
     p.add_argument("--build-context", metavar="DIR", default=".",
                    help="directory holding the Dockerfile (default: the current directory)")
+    p.add_argument("--secure", action="store_true",
+                   help="the secure profile: a one-shot `secrets` service writes fresh credentials and the router's "
+                        "access-control policy to ./secrets/<run id>/ at every `up`; every other service mounts only "
+                        "its own part, read-only, and logs in with it (see docs/deployment.md)")
+    p.add_argument("--tls-dir", metavar="DIR", default=None,
+                   help="with --secure: TLS links; DIR holds ca.pem, router.pem (valid for the host name "
+                        "\"router\") and router-key.pem, mounted into the secrets service only")
     p.set_defaults(handler=cmd_compose)
+
+    p = sub.add_parser(
+        "secrets", help="write fresh credentials and the router's access-control policy for one run of a spec",
+        description="Write the secrets of one run of SPEC (run id ID) to DIR, replacing any previous set there as "
+                    "a whole (written next to it, then renamed into place): a fresh random password per process, "
+                    "the router's user/password dictionary and its access-control policy, in which each agent may "
+                    "publish only on its own keys and query only its neighbours, and only the coordinator may "
+                    "publish the truth feed and receive commands. One subdirectory per process, so that each "
+                    "container can mount only its own: DIR/router/security.json (for formation router "
+                    "--security-config; the paths in it are relative to its directory), DIR/coordinator/"
+                    "credentials.json and DIR/agent-<id>/credentials.json (for --credentials); with TLS, "
+                    "DIR/<process>/ca.pem (for --tls-ca) and the router's certificate and key in DIR/router/. "
+                    "Directories 0700, files 0600. The `secrets` service of `formation compose --secure` runs it.")
+    p.add_argument("spec", metavar="SPEC", help="formation spec file (.toml)")
+    p.add_argument("--run-id", required=True, metavar="ID",
+                   help="run id of the deployment (the coordinator's and the agents' --run-id): the policy covers "
+                        "the keys formation/ID/... only")
+    p.add_argument("--out", required=True, metavar="DIR",
+                   help="directory to write (its parent must exist); an existing DIR must hold secrets written by "
+                        "this command (or nothing but empty directories)")
+    add_router_tls_flags(p, "TLS links: ")
+    p.set_defaults(handler=cmd_secrets)
 
 
 def _command_line(args: argparse.Namespace) -> str:
@@ -44,7 +76,28 @@ def _command_line(args: argparse.Namespace) -> str:
         words.append("--viewer")
     if args.build_context != ".":
         words += ["--build-context", args.build_context]
+    if args.secure:
+        words.append("--secure")
+    if args.tls_dir is not None:
+        words += ["--tls-dir", args.tls_dir]
     return shlex.join(words)
+
+
+def _tls_dir(args: argparse.Namespace) -> Path | None:
+    """``--tls-dir``: a directory holding the three PEM files (checked now, not when the stack starts)."""
+    from deploy.compose import TLS_DIR_FILES
+
+    if args.tls_dir is None:
+        return None
+    if not args.secure:
+        raise UsageError("--tls-dir: only with --secure")
+    tls_dir = Path(args.tls_dir)
+    if not tls_dir.is_dir():
+        raise UsageError(f"--tls-dir: {args.tls_dir} is not a directory")
+    for name in TLS_DIR_FILES:
+        if not (tls_dir / name).is_file():
+            raise UsageError(f"--tls-dir: {args.tls_dir} has no {name} (expected {', '.join(TLS_DIR_FILES)})")
+    return tls_dir
 
 
 def cmd_compose(args: argparse.Namespace) -> int:
@@ -59,6 +112,7 @@ def cmd_compose(args: argparse.Namespace) -> int:
     context = Path(args.build_context)
     if not context.is_dir():
         raise UsageError(f"--build-context: {args.build_context} is not a directory")
+    tls_dir = _tls_dir(args)
     spec, _ = load_and_analyse(args.spec)
     out = Path(args.out) if args.out is not None else None
     if out is not None and out.is_dir():
@@ -74,10 +128,36 @@ def cmd_compose(args: argparse.Namespace) -> int:
         mode=args.mode,
         run_id=args.run_id,
         viewer=args.viewer,
+        secure=args.secure,
+        tls_dir=relative_to(tls_dir, base) if tls_dir is not None else None,
+        file_name=_file_name(out, args.secure),
     )
     text = compose_text(spec, options)
     if out is None:
         sys.stdout.write(text)
     else:
         atomic_write_bytes(out, text.encode())
+    return 0
+
+
+def _file_name(out: Path | None, secure: bool) -> str | None:
+    """The file name the header's usage lines pass to ``docker compose -f`` (None: Compose's default)."""
+    from deploy.compose import SECURE_FILE
+
+    name = out.name if out is not None else (SECURE_FILE if secure else None)
+    return None if name == "docker-compose.yml" else name
+
+
+def cmd_secrets(args: argparse.Namespace) -> int:
+    from formation.commands import load_and_analyse
+    from transport.keys import KeySpace, check_run_id
+    from transport.security import replace_run_security, run_neighbours, tls_from_flags
+
+    keys = KeySpace(check_run_id(args.run_id))
+    tls = tls_from_flags(args.tls_ca, args.tls_certificate, args.tls_key)
+    _spec, analysis = load_and_analyse(args.spec)
+    written = replace_run_security(Path(args.out), keys, run_neighbours(analysis.model), tls)
+    processes = ", ".join(p.name for p in sorted(written.directory.iterdir()) if p.is_dir())
+    print(f"formation secrets: run {keys.run_id}: fresh secrets for {processes} in {written.directory}"
+          f"{' (TLS)' if written.tls else ''}")
     return 0

@@ -17,6 +17,19 @@ Layout of the generated stack (container paths):
   ends the stack (``docker compose up --abort-on-container-exit --exit-code-from coordinator``).
 - ``agent-<id>``: ``formation agent /specs/<spec file> --id <id> ...``, one container per agent.
 - ``viewer`` (profile ``viewer``, not started by default): a Rerun web viewer and gRPC proxy.
+
+The secure profile (``formation compose --secure``) adds a one-shot ``secrets`` service that runs
+``formation secrets`` into the host's ``./secrets/<run id>/`` (mounted at ``/secrets``) at every
+``up``: fresh passwords and the router's access-control policy, one subdirectory per process.
+Every other service waits for it to complete successfully (``depends_on`` condition
+``service_completed_successfully``), mounts only its own subdirectory read-only at the same
+container path (``/secrets/<run id>/<process>``) and logs in with it (``--security-config`` for
+the router, ``--credentials`` for the others). ``attach: false`` keeps the one-shot's exit from
+ending a ``docker compose up --abort-on-container-exit`` (Compose watches the services it attaches
+to). The secrets stay out of ``./runs``, which every service mounts. With ``--tls-dir DIR``, the
+``secrets`` service alone mounts DIR (``ca.pem``, ``router.pem``, ``router-key.pem``) and copies
+each file where it is used (the router's key into the router's directory only); the links are
+``tls/``, so the router's certificate must be valid for the host name ``router``.
 """
 
 from __future__ import annotations
@@ -30,6 +43,17 @@ from pathlib import Path, PurePosixPath
 
 from formation.errors import UsageError
 from formation.spec import FormationSpec, Mode
+from transport.security import (
+    CA_FILE,
+    COORDINATOR_USER,
+    CREDENTIALS_FILE,
+    ROUTER_CERTIFICATE_FILE,
+    ROUTER_CONFIG_FILE,
+    ROUTER_DIR,
+    ROUTER_KEY_FILE,
+    TLS_FLAGS,
+    agent_user,
+)
 
 #: Image tag used by every service (built from the project's Dockerfile).
 DEFAULT_IMAGE = "formation-emulator:latest"
@@ -54,6 +78,20 @@ VIEWER_GRPC_PORT = 9876
 VIEWER_WEB_PORT = 9090
 #: Where the coordinator and the agents stream to with ``formation compose --viewer``.
 VIEWER_URL = f"rerun+http://{VIEWER_SERVICE}:{VIEWER_GRPC_PORT}/proxy"
+
+#: Service name of the secure profile's one-shot that writes the run's secrets.
+SECRETS_SERVICE = "secrets"
+#: Host directory (relative to the compose file) of the secure profile's secrets, one subdirectory per run id.
+SECRETS_HOST_DIR = "./secrets"
+#: Container directory :data:`SECRETS_HOST_DIR` is mounted on (the ``secrets`` service mounts all of
+#: it; every other service only its own ``<run id>/<process>`` subdirectory, at the same path).
+SECRETS_MOUNT = "/secrets"
+#: Container directory of ``--tls-dir`` (mounted into the ``secrets`` service only).
+TLS_MOUNT = "/tls"
+#: The PEM files ``--tls-dir`` must hold, in the order of :data:`transport.security.TLS_FLAGS`.
+TLS_DIR_FILES = (CA_FILE, ROUTER_CERTIFICATE_FILE, ROUTER_KEY_FILE)
+#: Name of the checked-in secure compose file (``formation compose specs/rectangle_2d.toml --secure``).
+SECURE_FILE = "docker-compose.secure.yml"
 
 _RUN_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_-]{0,63}$")
 
@@ -85,7 +123,9 @@ class ComposeOptions:
     such as ``./specs/rectangle_2d.toml``, or an absolute one); ``build_context`` likewise for
     the directory holding the Dockerfile. ``command`` is the command line shown in the header.
     ``viewer``: the coordinator and the agents also stream their recording to the ``viewer``
-    service (which must then be started first).
+    service (which must then be started first). ``secure``: the secure profile; ``tls_dir`` (with
+    it) the directory of the PEM files as seen from the compose file's directory. ``file_name``:
+    the compose file's name in the usage lines of the header (None: Compose's default file).
     """
 
     spec_path: str
@@ -95,6 +135,9 @@ class ComposeOptions:
     mode: Mode | None = None
     run_id: str | None = None
     viewer: bool = False
+    secure: bool = False
+    tls_dir: str | None = None
+    file_name: str | None = None
 
 
 def relative_to(path: Path, base: Path) -> str:
@@ -130,31 +173,73 @@ def _comment(text: str) -> str:
 # --------------------------------------------------------------------------- services
 
 
-def router_command() -> list[str]:
+@dataclass(frozen=True)
+class StackSecurity:
+    """The secure profile's part of the service commands and mounts (run ``run_id``)."""
+
+    run_id: str
+    tls: bool = False
+
+    @property
+    def protocol(self) -> str:
+        return "tls" if self.tls else "tcp"
+
+    def process_dir(self, process: str) -> str:
+        """Container path of one process's secrets (``router``, ``coordinator``, ``agent-3``)."""
+        return f"{SECRETS_MOUNT}/{self.run_id}/{process}"
+
+    def volume(self, process: str) -> str:
+        """The read-only bind mount of that process's secrets, and nothing else."""
+        return f"{SECRETS_HOST_DIR}/{self.run_id}/{process}:{self.process_dir(process)}:ro"
+
+    def router_args(self) -> list[str]:
+        return ["--security-config", f"{self.process_dir(ROUTER_DIR)}/{ROUTER_CONFIG_FILE}"]
+
+    def login_args(self, user: str) -> list[str]:
+        args = ["--credentials", f"{self.process_dir(user)}/{CREDENTIALS_FILE}"]
+        return args + (["--tls-ca", f"{self.process_dir(user)}/{CA_FILE}"] if self.tls else [])
+
+    def secrets_command(self, spec_file: str) -> list[str]:
+        """Arguments of the one-shot ``secrets`` service."""
+        args = ["secrets", spec_file, "--run-id", self.run_id, "--out", f"{SECRETS_MOUNT}/{self.run_id}"]
+        if self.tls:
+            for flag, name in zip(TLS_FLAGS, TLS_DIR_FILES, strict=True):
+                args += [flag, f"{TLS_MOUNT}/{name}"]
+        return args
+
+
+def _router_endpoint(security: StackSecurity | None) -> str:
+    return f"{security.protocol if security else 'tcp'}/{ROUTER_SERVICE}:{ROUTER_PORT}"
+
+
+def router_command(security: StackSecurity | None = None) -> list[str]:
     """Arguments (after the ``formation`` entrypoint) of the router service."""
-    return ["router", "--listen", f"tcp/0.0.0.0:{ROUTER_PORT}"]
+    protocol = security.protocol if security else "tcp"
+    return ["router", "--listen", f"{protocol}/0.0.0.0:{ROUTER_PORT}", *(security.router_args() if security else [])]
 
 
-def coordinator_command(spec_file: str, run_id: str, mode: Mode | None, viewer: bool = False) -> list[str]:
+def coordinator_command(spec_file: str, run_id: str, mode: Mode | None, viewer: bool = False,
+                        security: StackSecurity | None = None) -> list[str]:
     """Arguments of the coordinator service; ``spec_file`` is the container path of the spec."""
     args = ["coordinator", spec_file, "--out", f"{RUNS_MOUNT}/{run_id}",
-            "--connect", f"tcp/{ROUTER_SERVICE}:{ROUTER_PORT}", "--run-id", run_id,
+            "--connect", _router_endpoint(security), "--run-id", run_id,
             "--wait-agents", str(WAIT_AGENTS_S)]
     if mode is not None:
         args += ["--mode", mode]
     if viewer:
         args += ["--live-url", VIEWER_URL]
-    return args
+    return args + (security.login_args(COORDINATOR_USER) if security else [])
 
 
-def agent_command(spec_file: str, run_id: str, agent_id: int, viewer: bool = False) -> list[str]:
+def agent_command(spec_file: str, run_id: str, agent_id: int, viewer: bool = False,
+                  security: StackSecurity | None = None) -> list[str]:
     """Arguments of the service of agent ``agent_id``."""
     args = ["agent", spec_file, "--id", str(agent_id),
-            "--connect", f"tcp/{ROUTER_SERVICE}:{ROUTER_PORT}", "--run-id", run_id,
+            "--connect", _router_endpoint(security), "--run-id", run_id,
             "--out", f"{RUNS_MOUNT}/{run_id}", "--wait-coordinator", str(WAIT_AGENTS_S)]
     if viewer:
         args += ["--live-url", VIEWER_URL]
-    return args
+    return args + (security.login_args(agent_user(agent_id)) if security else [])
 
 
 def viewer_command() -> list[str]:
@@ -163,56 +248,94 @@ def viewer_command() -> list[str]:
             "--web-viewer-port", str(VIEWER_WEB_PORT)]
 
 
+def _secure_notes(run_id: str, tls_dir: str | None) -> list[str]:
+    """Header lines of the secure profile."""
+    lines = [
+        f"# Secure profile: at every `up`, the one-shot `{SECRETS_SERVICE}` service (`formation secrets`) first",
+        "# writes fresh credentials (a password per process) and the router's access-control policy to",
+        f"# {SECRETS_HOST_DIR}/{run_id}/, one subdirectory per process (directories 0700, files 0600,",
+        "# owned by the image's user, root); every other service starts once it has succeeded and mounts",
+        "# only its own subdirectory, read-only. The router admits only these users; each agent may publish",
+        "# only on its own keys and query only its neighbours; only the coordinator may publish the truth",
+        "# feed and receive commands. Needs Docker Compose 2.20 or later (`attach: false`: the one-shot's",
+        "# exit does not end the stack).",
+    ]
+    if tls_dir is not None:
+        return lines + [
+            f"# TLS links (tls/): the {SECRETS_SERVICE} service copies {_comment(tls_dir)}/{CA_FILE}, "
+            f"{ROUTER_CERTIFICATE_FILE} and",
+            f"# {ROUTER_KEY_FILE} where they are used; the router's certificate must be valid for the host",
+            f"# name \"{ROUTER_SERVICE}\".",
+        ]
+    return lines + [
+        f"# Links are plain TCP; for TLS regenerate with --tls-dir DIR (DIR/{CA_FILE}, {ROUTER_CERTIFICATE_FILE}",
+        f"# and {ROUTER_KEY_FILE}; the router's certificate must be valid for the host name \"{ROUTER_SERVICE}\").",
+    ]
+
+
 def compose_text(spec: FormationSpec, options: ComposeOptions) -> str:
     """The compose file for ``spec`` (YAML text ending in a newline); deterministic."""
     run_id = check_run_id(options.run_id if options.run_id is not None else default_run_id(spec))
     if ":" in options.spec_path:
         raise UsageError(f"SPEC: a path with ':' cannot be a Docker bind mount, got {options.spec_path!r}")
+    if options.tls_dir is not None and not options.secure:
+        raise UsageError("--tls-dir: only with --secure")
+    if options.tls_dir is not None and ":" in options.tls_dir:
+        raise UsageError(f"--tls-dir: a path with ':' cannot be a Docker bind mount, got {options.tls_dir!r}")
+    security = StackSecurity(run_id, tls=options.tls_dir is not None) if options.secure else None
     spec_name = PurePosixPath(options.spec_path).name
     spec_file = f"{SPEC_MOUNT}/{spec_name}"
     spec_volume = f"{options.spec_path}:{spec_file}:ro"
     runs_volume = f"{RUNS_HOST_DIR}:{RUNS_MOUNT}"
     n = len(spec.ids)
     mode_note = f"mode {options.mode} (from --mode)" if options.mode else f"mode {spec.run.mode} (from the spec)"
+    compose = f"docker compose -f {options.file_name}" if options.file_name else "docker compose"
+    checked_in = SECURE_FILE if options.secure else "docker-compose.yml"
 
     web_url = f"http://localhost:{VIEWER_WEB_PORT}/?url=rerun%2Bhttp%3A%2F%2Flocalhost%3A{VIEWER_GRPC_PORT}%2Fproxy"
     if options.viewer:
         viewer_notes = [
             "# The coordinator and the agents stream live to the viewer service (--viewer): start it",
             "# first, open the URL below, then run the stack as above:",
-            f"#   docker compose --profile {VIEWER_SERVICE} up -d {VIEWER_SERVICE}",
-            f"#   {web_url}",
         ]
     else:
         viewer_notes = [
             f"# Optional live Rerun viewer (profile \"{VIEWER_SERVICE}\"): regenerate with --viewer so that the",
             "# coordinator and the agents stream to it, start it first, then run the stack as above:",
-            f"#   docker compose --profile {VIEWER_SERVICE} up -d {VIEWER_SERVICE}",
-            f"#   {web_url}",
         ]
+    viewer_notes += [f"#   {_comment(compose)} --profile {VIEWER_SERVICE} up -d {VIEWER_SERVICE}", f"#   {web_url}"]
+    protocol = security.protocol if security is not None else "tcp"
+    remote_notes = ["# Agents on other machines: publish the router's port (see the router service) and start",
+                    f"#   formation agent SPEC --id N --connect {protocol}/<this host>:{ROUTER_PORT} --run-id {run_id}"]
+    if security is not None:
+        copy = f"<a copy of {SECRETS_HOST_DIR}/{run_id}/agent-N made after the {SECRETS_SERVICE} service ran>"
+        remote_notes[-1] += " \\"
+        remote_notes.append(f"#       --credentials {copy}/{CREDENTIALS_FILE}"
+                            + (f" --tls-ca <the same>/{CA_FILE}" if security.tls else ""))
     lines: list[str] = [
         f"# Generated by `{_comment(options.command)}`: do not edit, regenerate.",
-        "# (A test keeps the checked-in docker-compose.yml identical to that command's output.)",
+        f"# (A test keeps the checked-in {checked_in} identical to that command's output.)",
         "#",
         f"# Spec {_comment(json.dumps(spec.name))}: {n} agent{'s' if n != 1 else ''}, {mode_note}, run id {run_id}.",
         "# One Zenoh router, one coordinator (world truth, integration, outputs) and one container per",
         "# agent, all from the image the Dockerfile builds. Outputs go to ./runs/" + run_id + "/:",
         "# summary.json, trajectory.npz and the Rerun recording parts (see docs/deployment.md).",
         "#",
+        *([*_secure_notes(run_id, options.tls_dir), "#"] if security is not None else []),
         "# Run it; the run's end (the coordinator's exit code: 0 when it completes) stops the whole stack:",
-        "#   docker compose up --build --abort-on-container-exit --exit-code-from coordinator",
-        "#   docker compose down",
+        f"#   {_comment(compose)} up --build --abort-on-container-exit --exit-code-from coordinator",
+        f"#   {_comment(compose)} down",
         "#",
         *viewer_notes,
         "#",
-        "# Agents on other machines: publish the router's port (see the router service) and start",
-        f"#   formation agent SPEC --id N --connect tcp/<this host>:{ROUTER_PORT} --run-id {run_id}",
+        *remote_notes,
         "",
         "services:",
     ]
 
-    def service(name: str, command: list[str], *, depends: bool, volumes: list[str],
-                extra: Sequence[str] = ()) -> None:
+    def service(name: str, command: list[str], *, volumes: list[str], depends: Sequence[str] = (),
+                comment: Sequence[str] = (), extra: Sequence[str] = ()) -> None:
+        lines.extend(comment)
         lines.append(f"  {name}:")
         lines.append(f"    image: {_q(options.image)}")
         lines.append("    build:")
@@ -223,21 +346,42 @@ def compose_text(spec: FormationSpec, options: ComposeOptions) -> str:
         lines.append(f"      PYTHONUNBUFFERED: {_q('1')}")
         if volumes:
             lines.append(f"    volumes: {_flow(volumes)}")
-        if depends:
-            lines.append(f"    depends_on: {_flow([ROUTER_SERVICE])}")
+        if depends and security is None:
+            lines.append(f"    depends_on: {_flow(depends)}")
+        elif depends:  # the secrets first, and completed
+            lines.append("    depends_on:")
+            for dep in depends:
+                condition = "service_completed_successfully" if dep == SECRETS_SERVICE else "service_started"
+                lines.append(f"      {dep}:")
+                lines.append(f"        condition: {_q(condition)}")
         lines.append(f"    restart: {_q('no')}")
         lines.extend(extra)
         lines.append("")
 
-    service(ROUTER_SERVICE, router_command(), depends=False, volumes=[], extra=[
-        "    # To let agents on other machines join, publish the router port (firewall: allow TCP 7447):",
-        f"    # ports: [{_q(f'{ROUTER_PORT}:{ROUTER_PORT}')}]",
-    ])
-    service(COORDINATOR_SERVICE, coordinator_command(spec_file, run_id, options.mode, options.viewer), depends=True,
-            volumes=[spec_volume, runs_volume])
+    first = [SECRETS_SERVICE] if security is not None else []
+    if security is not None:
+        tls_volume = [f"{options.tls_dir}:{TLS_MOUNT}:ro"] if options.tls_dir is not None else []
+        service(SECRETS_SERVICE, security.secrets_command(spec_file),
+                volumes=[spec_volume, f"{SECRETS_HOST_DIR}:{SECRETS_MOUNT}", *tls_volume], comment=[
+                    f"  # One-shot, first at every `up`: fresh secrets for this run in {SECRETS_HOST_DIR}/{run_id}/,",
+                    "  # replacing the previous set as a whole. No network; not attached (its exit does not end",
+                    "  # the stack).",
+                ], extra=["    attach: false", f"    network_mode: {_q('none')}"])
+    service(ROUTER_SERVICE, router_command(security), depends=first,
+            volumes=[security.volume(ROUTER_DIR)] if security is not None else [], extra=[
+                "    # To let agents on other machines join, publish the router port (firewall: allow TCP 7447):",
+                f"    # ports: [{_q(f'{ROUTER_PORT}:{ROUTER_PORT}')}]",
+            ])
+
+    def own(process: str) -> list[str]:
+        """The bind mount of ``process``'s own secrets (secure profile)."""
+        return [security.volume(process)] if security is not None else []
+
+    service(COORDINATOR_SERVICE, coordinator_command(spec_file, run_id, options.mode, options.viewer, security),
+            depends=[*first, ROUTER_SERVICE], volumes=[spec_volume, runs_volume, *own(COORDINATOR_USER)])
     for agent_id in spec.ids:
-        service(agent_service(agent_id), agent_command(spec_file, run_id, agent_id, options.viewer), depends=True,
-                volumes=[spec_volume, runs_volume])
+        service(agent_service(agent_id), agent_command(spec_file, run_id, agent_id, options.viewer, security),
+                depends=[*first, ROUTER_SERVICE], volumes=[spec_volume, runs_volume, *own(agent_user(agent_id))])
 
     lines += [
         f"  # Live Rerun viewer, only with `--profile {VIEWER_SERVICE}`: a web viewer and the gRPC proxy the",

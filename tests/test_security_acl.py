@@ -9,9 +9,11 @@ coordinator publishes the truth feed and receives commands), not from the policy
 from __future__ import annotations
 
 import contextlib
+import errno
 import json
 import os
 import random
+import re
 import socket
 import stat
 import threading
@@ -95,6 +97,12 @@ def test_files_are_private_and_credentials_distinct(tmp_path: Path) -> None:
     assert sorted(files.credentials) == ["agent-1", "agent-2", "agent-3", "agent-4", "coordinator"]
     for path in written:
         assert stat.S_IMODE(path.stat().st_mode) == 0o600, path
+        assert stat.S_IMODE(path.parent.stat().st_mode) == 0o700, path
+    # one directory per process, so that each container can mount only its own
+    assert sorted(p.name for p in files.directory.iterdir()) == [
+        ".formation-secrets", "agent-1", "agent-2", "agent-3", "agent-4", "coordinator", "router"]
+    assert {path.parent.name for path in files.credentials.values()} == set(files.credentials)
+    assert sorted(p.name for p in (files.directory / "router").iterdir()) == ["security.json", "users.txt"]
     lines = files.dictionary.read_text().splitlines()
     users = dict(line.split(":") for line in lines)
     assert len(set(users.values())) == 5
@@ -105,6 +113,63 @@ def test_files_are_private_and_credentials_distinct(tmp_path: Path) -> None:
         security.write_private(files.dictionary, "x")
     again = security.write_run_security(tmp_path / "t", KeySpace("run1"), NEIGHBOURS)
     assert again.dictionary.read_text() != files.dictionary.read_text()  # fresh per run
+
+
+def test_router_config_paths_are_relative_to_it_wherever_it_is_mounted(tmp_path: Path) -> None:
+    files = security.write_run_security(tmp_path / "s", KeySpace("run1"), NEIGHBOURS)
+    doc = json.loads(files.router_config.read_text())
+    assert doc["transport/auth/usrpwd"] == {"dictionary_file": "users.txt"}
+    moved = tmp_path / "elsewhere"
+    files.router_config.parent.rename(moved)  # e.g. mounted at another path in a container
+    entries = security.load_entries(moved / "security.json")
+    assert entries["transport/auth/usrpwd"] == {"dictionary_file": str((moved / "users.txt").resolve())}
+    assert entries["access_control"] == doc["access_control"]
+    (moved / "users.txt").unlink()
+    with pytest.raises(UsageError, match=r"^--security-config: .*security\.json: transport/auth/usrpwd/"
+                                         r"dictionary_file: no such file .*/elsewhere/users\.txt$"):
+        security.load_entries(moved / "security.json")
+
+
+def test_replacing_secrets_is_all_or_nothing(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    keys = KeySpace("run1")
+    target = tmp_path / "s"
+
+    def contents() -> dict[str, bytes]:
+        return {str(p.relative_to(tmp_path)): p.read_bytes() for p in sorted(tmp_path.rglob("*")) if p.is_file()}
+
+    first = security.replace_run_security(target, keys, NEIGHBOURS)
+    before = contents()
+    real_write, calls = security.write_private, []
+
+    def disk_full_on_the_fourth_file(path: Path, text: str) -> Path:  # a failure halfway through a new set
+        calls.append(path)
+        if len(calls) == 4:
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        return real_write(path, text)
+
+    monkeypatch.setattr(security, "write_private", disk_full_on_the_fourth_file)
+    with pytest.raises(UsageError, match=rf"^--out: cannot write {re.escape(str(target))}: No space left on device$"):
+        security.replace_run_security(target, keys, NEIGHBOURS)
+    assert len(calls) == 4
+    assert contents() == before  # the previous set, untouched, and nothing half-written beside it
+    monkeypatch.undo()
+    second = security.replace_run_security(target, keys, NEIGHBOURS)
+    assert second.directory == first.directory == target
+    assert [p.name for p in tmp_path.iterdir()] == ["s"]
+    assert second.dictionary.read_text() != before["s/router/users.txt"].decode()
+
+
+def test_replacing_secrets_refuses_a_directory_it_did_not_write(tmp_path: Path) -> None:
+    keys = KeySpace("run1")
+    (tmp_path / "docker-made" / "router").mkdir(parents=True)  # empty bind-mount sources: replaced
+    written = security.replace_run_security(tmp_path / "docker-made", keys, NEIGHBOURS)
+    assert written.dictionary.is_file()
+    (tmp_path / "mine").mkdir()
+    (tmp_path / "mine" / "notes.txt").write_text("keep me")
+    with pytest.raises(UsageError, match=r"^--out: .*mine holds files that formation secrets did not write; "
+                                         r"refusing to replace it$"):
+        security.replace_run_security(tmp_path / "mine", keys, NEIGHBOURS)
+    assert (tmp_path / "mine" / "notes.txt").read_text() == "keep me"
 
 
 @pytest.mark.parametrize(("text", "match"), [

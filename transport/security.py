@@ -17,9 +17,25 @@ without valid credentials cannot connect at all. TLS is optional: with certifica
 router listens on ``tls/`` endpoints and the clients verify it against a CA certificate.
 
 Everything here is a pure function returning Zenoh configuration values (``key -> JSON value``,
-as taken by ``zenoh.Config.insert_json5`` after ``json.dumps``), plus :func:`write_private` and
-:func:`write_run_security`, which write the secrets with mode 0600 in a 0700 directory. The
-verified Zenoh 1.10 configuration keys are ``access_control`` (``enabled``,
+as taken by ``zenoh.Config.insert_json5`` after ``json.dumps``), plus the functions that write a
+run's secrets: :func:`write_run_security` (used by ``formation run --secure``) and
+:func:`replace_run_security` (``formation secrets``, the compose file's ``secrets`` service).
+
+Layout of a run's secrets directory (directories 0700, files 0600), one subdirectory per process
+so that each container can mount only its own::
+
+    DIR/.formation-secrets            what wrote it (run id, processes): marks DIR as replaceable
+    DIR/router/users.txt              the user/password dictionary
+    DIR/router/security.json          formation router --security-config (dictionary, policy, TLS)
+    DIR/router/{ca,router,router-key}.pem   with TLS: copies of the given PEM files
+    DIR/coordinator/credentials.json  formation coordinator --credentials
+    DIR/agent-<i>/credentials.json    formation agent --id <i> --credentials
+    DIR/<process>/ca.pem              with TLS: the CA certificate (formation ... --tls-ca)
+
+Paths inside ``security.json`` are relative to its directory and resolved by :func:`load_entries`,
+so the directory works wherever it is mounted or copied.
+
+The verified Zenoh 1.10 configuration keys are ``access_control`` (``enabled``,
 ``default_permission``, ``rules`` with ``messages``/``flows``/``key_exprs``/``permission``,
 ``subjects`` with ``usernames``, ``policies``) and ``transport/auth/usrpwd``
 (``user``/``password`` on a client, ``dictionary_file`` on the router: lines ``user:password``).
@@ -30,18 +46,36 @@ from __future__ import annotations
 import json
 import os
 import secrets
+import shutil
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from formation.errors import UsageError
 from transport.keys import KeySpace
+
+if TYPE_CHECKING:
+    from formation.model import FormationModel
 
 #: User name of the coordinator process.
 COORDINATOR_USER = "coordinator"
 #: Fields of a credentials file (JSON).
 CREDENTIAL_FIELDS = ("user", "password")
+
+#: Names inside a run's secrets directory (see the module docstring).
+ROUTER_DIR = "router"
+DICTIONARY_FILE = "users.txt"
+ROUTER_CONFIG_FILE = "security.json"
+CREDENTIALS_FILE = "credentials.json"
+CA_FILE = "ca.pem"
+ROUTER_CERTIFICATE_FILE = "router.pem"
+ROUTER_KEY_FILE = "router-key.pem"
+MARKER_FILE = ".formation-secrets"
+#: ``format`` field of the marker file.
+MARKER_FORMAT = "formation-secrets/1"
+#: The command-line flags of the router's TLS files, in :class:`TlsFiles` order.
+TLS_FLAGS = ("--tls-ca", "--tls-certificate", "--tls-key")
 
 
 def agent_user(agent_id: int) -> str:
@@ -74,6 +108,11 @@ def dictionary_text(credentials: Mapping[str, str]) -> str:
 
 
 # --------------------------------------------------------------------------- access control
+
+
+def run_neighbours(model: FormationModel) -> dict[int, tuple[int, ...]]:
+    """``{agent id: the ids whose positions it may query}``: its neighbours in the shape graph."""
+    return {int(i): tuple(model.neighbourhood(int(i)).ids) for i in model.ids}
 
 
 def _rule(rule_id: str, flow: str, messages: Sequence[str], key_exprs: Sequence[str]) -> dict[str, Any]:
@@ -152,12 +191,31 @@ class TlsFiles:
 
     def check(self, for_router: bool) -> None:
         """Raise :class:`UsageError` naming the first missing file."""
-        paths: dict[str, Path | None] = {"--tls-ca": self.ca_certificate}
+        paths: list[Path | None] = [self.ca_certificate]
         if for_router:
-            paths.update({"--tls-certificate": self.router_certificate, "--tls-key": self.router_private_key})
-        for flag, path in paths.items():
+            paths += [self.router_certificate, self.router_private_key]
+        for flag, path in zip(TLS_FLAGS, paths, strict=False):
             if path is None or not Path(path).is_file():
                 raise UsageError(f"{flag}: expected a PEM file, got {str(path) if path else 'nothing'}")
+
+
+def tls_from_flags(ca: str | None, certificate: str | None, key: str | None) -> TlsFiles | None:
+    """The router's TLS files given as ``--tls-ca``/``--tls-certificate``/``--tls-key``.
+
+    None when none is given; all three (existing files) or a one-line :class:`UsageError`
+    naming the flag.
+    """
+    given = (ca, certificate, key)
+    if not any(given):
+        return None
+    paths = []
+    for flag, value in zip(TLS_FLAGS, given, strict=True):
+        if not value:
+            raise UsageError(f"{flag}: expected a PEM file, got nothing (TLS needs all three files)")
+        paths.append(Path(value).resolve())
+    tls = TlsFiles(*paths)
+    tls.check(for_router=True)
+    return tls
 
 
 def tls_entries(tls: TlsFiles, for_router: bool) -> dict[str, Any]:
@@ -230,37 +288,150 @@ def load_credentials(path: str | Path, flag: str = "--credentials") -> tuple[str
     return values[0], values[1]
 
 
+def _private_dir(path: Path) -> Path:
+    """Create directory ``path`` (must not exist) with mode 0700, whatever the umask."""
+    path.mkdir(mode=0o700)
+    os.chmod(path, 0o700)
+    return path
+
+
 @dataclass(frozen=True)
 class RunSecurity:
-    """The secret files of one run (all mode 0600 in a 0700 directory)."""
+    """The secret files of one run (all mode 0600 in 0700 directories; layout in the module docstring)."""
 
     directory: Path
-    dictionary: Path
-    router_config: Path
-    credentials: dict[str, Path]
+    users: tuple[str, ...]
+    tls: bool = False
+
+    def process_dir(self, process: str) -> Path:
+        """The subdirectory of one process: ``router``, or a user (``coordinator``, ``agent-3``)."""
+        return self.directory / process
+
+    @property
+    def dictionary(self) -> Path:
+        return self.process_dir(ROUTER_DIR) / DICTIONARY_FILE
+
+    @property
+    def router_config(self) -> Path:
+        return self.process_dir(ROUTER_DIR) / ROUTER_CONFIG_FILE
+
+    @property
+    def credentials(self) -> dict[str, Path]:
+        """``{user: its credentials file}``."""
+        return {user: self.process_dir(user) / CREDENTIALS_FILE for user in self.users}
 
     def credentials_of(self, user: str) -> Path:
         return self.credentials[user]
+
+    def tls_ca_of(self, user: str) -> Path | None:
+        """The copy of the CA certificate in ``user``'s directory (None without TLS)."""
+        return self.process_dir(user) / CA_FILE if self.tls else None
 
 
 def write_run_security(directory: Path, keys: KeySpace, neighbours: Mapping[int, Sequence[int]],
                        tls: TlsFiles | None = None) -> RunSecurity:
     """Create ``directory`` (0700, must not exist) with fresh credentials for every process,
-    the router's dictionary and its security configuration (JSON: ``key -> value`` entries).
+    the router's dictionary and security configuration (JSON ``key -> value`` entries, paths
+    relative to its directory) and, with ``tls``, copies of the PEM files where they are used.
     """
-    directory.mkdir(mode=0o700)
-    os.chmod(directory, 0o700)  # whatever the umask
     creds = make_credentials(sorted(neighbours))
-    dictionary = write_private(directory / "users.txt", dictionary_text(creds))
-    entries = router_entries(dictionary, acl_config(keys, neighbours), tls)
-    router_config = write_private(directory / "router-security.json", json.dumps(entries, indent=1) + "\n")
-    paths = {user: write_private(directory / f"{user}.json", credentials_text(user, password))
-             for user, password in creds.items()}
-    return RunSecurity(directory, dictionary, router_config, paths)
+    layout = RunSecurity(directory, tuple(creds), tls is not None)
+    pem: dict[str, str] = {}
+    if tls is not None:
+        tls.check(for_router=True)
+        sources = (tls.ca_certificate, tls.router_certificate, tls.router_private_key)
+        for flag, name, source in zip(TLS_FLAGS, (CA_FILE, ROUTER_CERTIFICATE_FILE, ROUTER_KEY_FILE), sources,
+                                      strict=True):
+            try:
+                pem[name] = Path(str(source)).read_text(encoding="utf-8")
+            except (OSError, UnicodeDecodeError) as err:
+                raise UsageError(f"{flag}: cannot read {source}: {getattr(err, 'strerror', None) or err}") from None
+    _private_dir(directory)
+    router = _private_dir(layout.process_dir(ROUTER_DIR))
+    write_private(layout.dictionary, dictionary_text(creds))
+    for name, text in pem.items():
+        write_private(router / name, text)
+    local_tls = TlsFiles(Path(CA_FILE), Path(ROUTER_CERTIFICATE_FILE), Path(ROUTER_KEY_FILE)) if pem else None
+    entries = router_entries(Path(DICTIONARY_FILE), acl_config(keys, neighbours), local_tls)
+    write_private(layout.router_config, json.dumps(entries, indent=1) + "\n")
+    for user, password in creds.items():
+        _private_dir(layout.process_dir(user))
+        write_private(layout.credentials_of(user), credentials_text(user, password))
+        ca = layout.tls_ca_of(user)
+        if ca is not None:
+            write_private(ca, pem[CA_FILE])
+    marker = {"format": MARKER_FORMAT, "run_id": keys.run_id, "processes": [ROUTER_DIR, *creds], "tls": layout.tls}
+    write_private(directory / MARKER_FILE, json.dumps(marker) + "\n")
+    return layout
+
+
+def _replaceable(directory: Path) -> bool:
+    """Whether ``directory`` holds secrets written here (its marker) or nothing but empty directories
+    (as Docker leaves behind when it creates a missing bind-mount source)."""
+    try:
+        marker = json.loads((directory / MARKER_FILE).read_text(encoding="utf-8"))
+        if isinstance(marker, dict) and marker.get("format") == MARKER_FORMAT:
+            return True
+    except (OSError, ValueError):
+        pass
+    return all(not files and not any(Path(root, d).is_symlink() for d in dirs)
+               for root, dirs, files in os.walk(directory))
+
+
+def replace_run_security(directory: Path, keys: KeySpace, neighbours: Mapping[int, Sequence[int]],
+                         tls: TlsFiles | None = None, flag: str = "--out") -> RunSecurity:
+    """:func:`write_run_security` into ``directory``, replacing a previous set there as a whole.
+
+    The new set is written into a temporary sibling and renamed into place only once complete,
+    so ``directory`` never holds a half-written set (a failure leaves the previous one as it
+    was). The parent must exist; an existing ``directory`` must be a set written here (or
+    contain only empty directories): anything else is refused with a one-line UsageError.
+    """
+    parent = directory.parent
+    if not parent.is_dir():
+        raise UsageError(f"{flag}: directory {parent} does not exist")
+    if directory.is_symlink() or (directory.exists() and not directory.is_dir()):
+        raise UsageError(f"{flag}: {directory} exists and is not a directory")
+    if directory.exists() and not _replaceable(directory):
+        raise UsageError(f"{flag}: {directory} holds files that formation secrets did not write; refusing to "
+                         f"replace it")
+    token = secrets.token_hex(4)
+    staging = parent / f".{directory.name}.new-{token}"
+    retired = parent / f".{directory.name}.old-{token}"
+    try:
+        written = write_run_security(staging, keys, neighbours, tls)
+        if directory.exists():
+            os.rename(directory, retired)
+        try:
+            os.rename(staging, directory)
+        except OSError:
+            if retired.exists():  # put the previous set back
+                os.rename(retired, directory)
+            raise
+    except OSError as err:
+        raise UsageError(f"{flag}: cannot write {directory}: {err.strerror or err}") from None
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
+        if directory.is_dir():  # the new set (or the previous one) is in place: the retired one can go
+            shutil.rmtree(retired, ignore_errors=True)
+    return RunSecurity(directory, written.users, written.tls)
+
+
+#: Configuration entries holding file paths: (key, field of its object value or None).
+_PATH_ENTRIES = (
+    ("transport/auth/usrpwd", "dictionary_file"),
+    ("transport/link/tls/root_ca_certificate", None),
+    ("transport/link/tls/listen_certificate", None),
+    ("transport/link/tls/listen_private_key", None),
+)
 
 
 def load_entries(path: str | Path, flag: str = "--security-config") -> dict[str, Any]:
-    """Configuration entries (``key -> JSON value``) from a file written by :func:`write_run_security`."""
+    """Configuration entries (``key -> JSON value``) from a file written by :func:`write_run_security`.
+
+    Relative file paths in it (the dictionary, the PEM files) are relative to the file's own
+    directory; they are made absolute, and each must name an existing file.
+    """
     try:
         doc = json.loads(Path(path).read_text(encoding="utf-8"))
     except OSError as err:
@@ -269,4 +440,17 @@ def load_entries(path: str | Path, flag: str = "--security-config") -> dict[str,
         raise UsageError(f"{flag}: {path} is not JSON") from None
     if not isinstance(doc, dict) or not all(isinstance(k, str) for k in doc):
         raise UsageError(f"{flag}: {path}: expected a JSON object of configuration entries")
+    base = Path(path).resolve().parent
+    for key, field in _PATH_ENTRIES:
+        holder, name = (doc.get(key), field) if field is not None else (doc, key)
+        if not isinstance(holder, dict) or name not in holder:
+            continue
+        label = f"{key}/{field}" if field is not None else key
+        value = holder[name]
+        if not isinstance(value, str) or not value:
+            raise UsageError(f"{flag}: {path}: {label}: expected a file path")
+        resolved = str(base / value)  # an absolute value stays as it is
+        if not Path(resolved).is_file():
+            raise UsageError(f"{flag}: {path}: {label}: no such file {resolved}")
+        doc[key] = {**holder, name: resolved} if field is not None else resolved
     return doc
