@@ -11,29 +11,24 @@ in ``tests/test_distributed_lockstep.py``).
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
-
-import numpy as np
-from numpy.typing import NDArray
 
 from formation.control import control_command
 from formation.model import Neighbourhood
 from formation.spec import ControlSpec
 
-FloatArray = NDArray[np.float64]
-BoolArray = NDArray[np.bool_]
-
 
 @dataclass(frozen=True)
 class LocalController:
-    """Agent-side control law. Shapes: ``k`` neighbours (ascending id order), ``d`` dimensions.
+    """Agent-side control law on plain floats. Shapes: ``k`` neighbours (ascending id order), ``d`` dimensions.
 
     ``distance_sq`` (k,) m^2; ``desired`` (k, d) m (read only where ``oriented``); ``oriented`` (k,).
     """
 
-    distance_sq: FloatArray
-    desired: FloatArray
-    oriented: BoolArray
+    distance_sq: tuple[float, ...]
+    desired: tuple[tuple[float, ...], ...]
+    oriented: tuple[bool, ...]
     shape_gain: float
     orientation_gain: float
 
@@ -41,14 +36,14 @@ class LocalController:
     def for_agent(cls, neighbourhood: Neighbourhood, control: ControlSpec) -> LocalController:
         """The controller of the agent described by ``neighbourhood`` (its local constraint data)."""
         return cls(
-            distance_sq=neighbourhood.distance_sq.copy(),
-            desired=neighbourhood.desired.copy(),
-            oriented=neighbourhood.oriented.copy(),
+            distance_sq=tuple(float(x) for x in neighbourhood.distance_sq),
+            desired=tuple(tuple(float(x) for x in row) for row in neighbourhood.desired),
+            oriented=tuple(bool(x) for x in neighbourhood.oriented),
             shape_gain=control.shape_gain,
             orientation_gain=control.orientation_gain,
         )
 
-    def command(self, z: FloatArray) -> FloatArray:
-        """Velocity command (d,) in the agent's local frame (m/s) from measurements ``z`` (k, d)."""
+    def command(self, z: Sequence[Sequence[float]]) -> list[float]:
+        """Velocity command (d floats) in the agent's local frame (m/s) from measurements ``z`` (k rows of d)."""
         return control_command(z, self.distance_sq, self.desired, self.oriented,
                                self.shape_gain, self.orientation_gain)

@@ -39,7 +39,6 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
-from numpy.typing import NDArray
 
 from agents.controller import LocalController
 from formation.model import FormationModel
@@ -55,8 +54,6 @@ if TYPE_CHECKING:
 
     from transport.session import SessionOptions
 
-FloatArray = NDArray[np.float64]
-BoolArray = NDArray[np.bool_]
 
 #: Extra ticks of own positions kept beyond ``delay.steps`` (lockstep; real-time keeps 64 more).
 HISTORY_MARGIN = 8
@@ -160,8 +157,9 @@ class AgentProcess:
         self.pending: dict[int, list[zenoh.Query]] = {}
         self.n_pending = 0
         self.lost: set[int] = set()  # neighbours the coordinator declared lost
-        self.fresh: FloatArray = np.zeros((self.k, self.d))
-        self.own: FloatArray = np.zeros(self.d)
+        self.fresh: list[tuple[float, ...]] = [(0.0,) * self.d] * self.k  # the last reply of each neighbour slot
+        self.fresh_tick = [-1] * self.k  # and its tick
+        self.own: tuple[float, ...] = (0.0,) * self.d
         self.last_command: bytes | None = None
         self.last_command_tick = -1
         self.stats = _Stats()
@@ -236,6 +234,7 @@ class AgentProcess:
                                             consolidation=zenoh.ConsolidationMode.NONE)
             for j in self.nbr_ids
         }
+        self.slot_queriers = [self.queriers[j] for j in self.nbr_ids]
 
     # ------------------------------------------------------------------ events (main thread)
 
@@ -312,11 +311,12 @@ class AgentProcess:
                 sample = recv()
             except zenoh.ZError:
                 raise _Exit(4, f"agent {self.id}: the truth subscription closed") from None
-            if str(sample.key_expr) == wake_key:
+            data = sample.payload.to_bytes()
+            if not data and str(sample.key_expr) == wake_key:  # (a truth is never empty)
                 self._events()
                 continue
             arrived = time.perf_counter()
-            self._on_truth(sample.payload.to_bytes(), time.time())
+            self._on_truth(data, time.time())
             if self.mode == "realtime":
                 self._realtime_loop(arrived + REALTIME_PHASE * self.dt)
                 break
@@ -348,20 +348,21 @@ class AgentProcess:
                     self.history_len = self.tau + HISTORY_MARGIN + 64
             self._declare_queriers()
         lockstep = self.mode == "lockstep"
-        if k > self.ticks or k > self.newest + (1 if lockstep else 1000) or k < self.newest - (1 if lockstep else 1000):
-            self.stats.rejected_truths += 1  # a tick far from the current one (real-time: far from the newest)
+        window = 1 if lockstep else 1000  # real-time: ticks far from the newest are rejected
+        if k > self.ticks or not self.newest - window <= k <= self.newest + window:
+            self.stats.rejected_truths += 1
             return
         if k <= self.newest:
-            if self.mode == "lockstep" and k == self.last_command_tick and self.last_command is not None:
+            if lockstep and k == self.last_command_tick and self.last_command is not None:
                 self.command_pub.put(self.last_command)  # the coordinator re-sent: it missed our command
             return
-        if self.mode == "realtime":
+        if not lockstep:
             _push(self.stats.truth_latency_ms, 1e3 * (received - msg.sent))
         self._store(k, msg.position)
         if msg.lost:
             self.lost = self.lost | {j for j in msg.lost if j in self.nbr_ids}
-        if self.mode == "lockstep":
-            self._lockstep_round(k, np.array(msg.position, dtype=np.float64), time.perf_counter())
+        if lockstep:
+            self._lockstep_round(k, msg.position, time.perf_counter())
 
     def _truth_arrived(self, _key: str, data: bytes, received: float) -> bool:
         """Real-time: the receiver thread stores each truth on arrival, so that the neighbours'
@@ -370,12 +371,13 @@ class AgentProcess:
         return False  # nothing left for the main loop
 
     def _store(self, k: int, position: tuple[float, ...]) -> None:
+        """Keep tick ``k``'s own position and answer the neighbours' queries that waited for it."""
         data = codec.position_payload(k, self.id, list(position))
         with self.lock:
             t0 = time.perf_counter()
             self.history[k] = data
             self.newest = k
-            self.own = np.array(position, dtype=np.float64)
+            self.own = position
             self.history.pop(k - self.history_len, None)
             if len(self.history) > self.history_len:  # ticks were skipped (real-time): trim the oldest
                 for old in sorted(self.history)[: len(self.history) - self.history_len]:
@@ -390,13 +392,15 @@ class AgentProcess:
 
     # ------------------------------------------------------------------ lockstep
 
-    def _lockstep_round(self, k: int, own: FloatArray, t0: float) -> None:
-        need = max(k - self.tau, 0)
-        got = np.zeros(self.k, dtype=bool)
-        todo = [s for s in range(self.k) if self.nbr_ids[s] not in self.lost]
+    def _lockstep_round(self, k: int, own: tuple[float, ...], t0: float) -> None:
+        need = k - self.tau if k > self.tau else 0
         params = f"tick={need}"
+        nbr_ids, lost = self.nbr_ids, self.lost
+        todo = [s for s in range(self.k) if nbr_ids[s] not in lost] if lost else list(range(self.k))
+        complete = not lost  # every neighbour answers (none is lost)
+        queriers = self.slot_queriers
         while todo:
-            handlers = [(s, self.queriers[self.nbr_ids[s]].get(parameters=params)) for s in todo]
+            handlers = [(s, queriers[s].get(parameters=params)) for s in todo]
             raw = []
             for s, handler in handlers:
                 for reply in handler:  # the first reply is enough: do not wait for the stream's end
@@ -404,22 +408,24 @@ class AgentProcess:
                     if sample is not None:
                         raw.append((s, sample.payload.to_bytes()))
                         break
-            for s, data in raw:  # decode once everything is in (less work after each wake-up)
-                self._take(s, data, need, got, exact=True)
-            todo = [s for s in todo if not got[s] and self.nbr_ids[s] not in self.lost]
+            answered = {s for s, data in raw if self._take(s, data, need, exact=True)}  # decode once all are in
+            todo = [s for s in todo if s not in answered and nbr_ids[s] not in self.lost]
             if todo:  # no answer (the neighbour is restarting, or lost: the coordinator will say so)
                 self.stats.retries += len(todo)
                 time.sleep(RETRY_DELAY_S)
                 self._events()
                 if self.ended is not None:
                     return  # the run was stopped (e.g. aborted because that neighbour was lost)
-                todo = [s for s in todo if self.nbr_ids[s] not in self.lost]
+                todo = [s for s in todo if nbr_ids[s] not in self.lost]
+                complete = complete and not self.lost
         t1 = time.perf_counter()
         self.stats.t_wait += t1 - t0
-        self._measure_and_command(k, own, got, t1)
+        arrived = None if complete else [j not in self.lost for j in nbr_ids]
+        self._measure_and_command(k, own, arrived, t1)
 
-    def _take(self, slot: int, data: bytes, need: int, got: BoolArray, exact: bool) -> bool:
-        """Decode a neighbour reply into ``self.fresh[slot]``; returns whether it is older than ``need``."""
+    def _take(self, slot: int, data: bytes, need: int, exact: bool) -> bool:
+        """Decode a neighbour reply into ``self.fresh[slot]``; returns whether it was taken
+        (``exact``: only a reply for tick ``need``; otherwise any valid one)."""
         try:
             msg = codec.decode_position(data, self.d, self.nbr_ids[slot])
         except codec.MessageError:
@@ -429,24 +435,25 @@ class AgentProcess:
             self.stats.rejected += 1
             return False
         self.fresh[slot] = msg.position
-        got[slot] = True
-        return msg.tick < need
+        self.fresh_tick[slot] = msg.tick
+        return True
 
-    def _measure_and_command(self, k: int, own: FloatArray, arrived: BoolArray, t0: float) -> None:
-        before = self.sensor.lost_count.copy() if self.recorder is not None else None
-        z = self.sensor.sense(k, own, self.fresh, arrived)
+    def _measure_and_command(self, k: int, own: tuple[float, ...], arrived: list[bool] | None, t0: float) -> None:
+        """Sense, compute and send the command of tick ``k`` (``arrived``: None when every reading did)."""
+        sensor = self.sensor
+        z = sensor.sense(k, own, self.fresh, arrived)
         u = self.controller.command(z)
         t1 = time.perf_counter()
         s = self.stats
-        data = codec.command_payload(k, self.id, u.tolist(), time.time(), s.stale, int(self.sensor.lost_count.sum()))
+        data = codec.command_payload(k, self.id, u, time.time(), s.stale, sensor.lost_total)
         self.command_pub.put(data)
         t2 = time.perf_counter()
         self.last_command, self.last_command_tick = data, k
         s.rounds += 1
         s.t_compute += t1 - t0
         s.t_publish += t2 - t1
-        if before is not None:
-            self._record(k, z, self.sensor.lost_count == before, u)
+        if self.recorder is not None:
+            self._record(k, z, sensor.delivered, u)
 
     # ------------------------------------------------------------------ real-time
 
@@ -483,22 +490,22 @@ class AgentProcess:
         with self.lock:
             k, own = self.newest, self.own
         need = max(k - self.tau, 0)
-        got = np.zeros(self.k, dtype=bool)
-        stale = np.zeros(self.k, dtype=bool)
+        got = [False] * self.k
+        stale = [False] * self.k
         params = f"tick={need}"
         handlers = [(s, time.perf_counter(), self.queriers[j].get(parameters=params))
                     for s, j in enumerate(self.nbr_ids) if j not in self.lost]
         for s, sent, handler in handlers:  # every get ends by its reply or the budget (querier timeout)
             for reply in handler:
                 sample = reply.ok
-                if sample is not None:
-                    stale[s] = self._take(s, sample.payload.to_bytes(), need, got, exact=False)
-                    if got[s]:
-                        _push(self.stats.query_rtt_ms, 1e3 * (time.perf_counter() - sent))
-                        break
-        if not measured_once and not got.all():
+                if sample is not None and self._take(s, sample.payload.to_bytes(), need, exact=False):
+                    got[s] = True
+                    stale[s] = self.fresh_tick[s] < need
+                    _push(self.stats.query_rtt_ms, 1e3 * (time.perf_counter() - sent))
+                    break
+        if not measured_once and not all(got):
             return False  # nothing to hold yet: wait for one complete set of readings
-        self.stats.stale += int(np.sum(stale & got))
+        self.stats.stale += sum(1 for s in range(self.k) if stale[s] and got[s])
         t1 = time.perf_counter()
         self.stats.t_wait += t1 - t0
         self._measure_and_command(k, own, got, t1)
@@ -595,7 +602,7 @@ class AgentProcess:
         report = codec.Report(
             agent=self.id, pid=os.getpid(), ppid=os.getppid(), host=socket.gethostname(),
             rejected=s.rejected + s.rejected_truths + s.rejected_queries,
-            lost_readings=int(self.sensor.lost_count.sum()),
+            lost_readings=self.sensor.lost_total,
             stats=stats, part=self.recording_part,
         )
         self.report_pub.put(codec.encode(report))
@@ -615,9 +622,9 @@ class AgentProcess:
         else:
             self.recorder = AgentRecorder(self.model.spec, self.id, c.out_dir, c.recording_id)
 
-    def _record(self, k: int, z: FloatArray, delivered: BoolArray, u: FloatArray) -> None:
+    def _record(self, k: int, z: list[list[float]], delivered: list[bool], u: list[float]) -> None:
         try:
-            self.recorder.sense(k, k * self.dt, z, self.nbr_ids, delivered, u)
+            self.recorder.sense(k, k * self.dt, np.array(z), self.nbr_ids, np.array(delivered), np.array(u))
         except Exception:
             traceback.print_exc()
             print(f"formation agent {self.id}: recording disabled after the error above", file=sys.stderr)

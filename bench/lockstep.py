@@ -35,6 +35,7 @@ import json
 import os
 import platform
 import re
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -132,13 +133,15 @@ def main() -> int:
         for n in sizes:
             ticks = max(100, round(args.scale * BASE_TICKS * 4 / n))
             spec = spec_for(n, ticks, tmp)
-            best: dict[str, Any] = {"ticks": ticks, "reference": 0.0, "emulator": 0.0, "pattern": 0.0}
+            best: dict[str, Any] = {"ticks": ticks, "reference": 0.0, "emulator": 0.0, "pattern": 0.0, "runs": []}
             for r in range(args.repeat):
                 ref = reference_ticks_per_s(spec)
                 pat = pattern(n, ticks)
                 emu = emulator(spec, tmp / f"out_{n}_{r}")
                 print(f"  n={n:2d} run {r + 1}: reference {ref:9.0f}  emulator {emu['ticks_per_s']:6.1f}  "
                       f"pattern {pat['ticks_per_s']:6.1f} ticks/s   (load {os.getloadavg()[0]:.1f})", flush=True)
+                best["runs"].append({"reference": ref, "emulator": float(emu["ticks_per_s"]),
+                                     "pattern": float(pat["ticks_per_s"])})
                 best["reference"] = max(best["reference"], ref)
                 best["pattern"] = max(best["pattern"], float(pat["ticks_per_s"]))
                 if emu["ticks_per_s"] > best["emulator"]:
@@ -150,16 +153,19 @@ def main() -> int:
 
     print()
     print(f"machine: {platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}, "
-          f"load average {os.getloadavg()[0]:.1f} at the end; best of {args.repeat}")
+          f"load average {os.getloadavg()[0]:.1f} at the end; best of {args.repeat} (and the median of the "
+          f"interleaved runs' ratios)")
     head = (f"{'agents':>6} {'ticks':>6} {'reference':>10} {'emulator':>9} {'pattern':>8} {'emu/pat':>8} "
-            f"{'q/tick emu':>10} {'q/tick pat':>10} {'emu/pat (queries/s)':>20} {'ref/emu':>8}")
+            f"{'q/tick emu':>10} {'q/tick pat':>10} {'emu/pat (queries/s)':>20} {'ref/emu':>8} "
+            f"{'median run emu/pat':>19}")
     print(head)
     for n, b in results.items():
         ratio = b["emulator"] / b["pattern"]
         q_ratio = ratio * b["queries_per_tick"] / b["pattern_queries_per_tick"]
+        b["median_run_ratio"] = statistics.median(r["emulator"] / r["pattern"] for r in b["runs"])
         print(f"{n:>6} {b['ticks']:>6} {b['reference']:>10.0f} {b['emulator']:>9.1f} {b['pattern']:>8.1f} "
               f"{ratio:>8.2f} {b['queries_per_tick']:>10} {b['pattern_queries_per_tick']:>10} {q_ratio:>20.2f} "
-              f"{b['reference'] / b['emulator']:>8.0f}")
+              f"{b['reference'] / b['emulator']:>8.0f} {b['median_run_ratio']:>19.2f}")
     print()
     print("where one emulator tick goes (microseconds per tick; agent columns are the mean over agents):")
     tables = [

@@ -29,6 +29,7 @@ import sys
 import threading
 import time
 import traceback
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -125,16 +126,18 @@ class Coordinator:
         self.row = {agent_id: r for r, agent_id in enumerate(self.ids)}
         self.command_rows = {self.keys.command(agent_id): r for r, agent_id in enumerate(self.ids)}
         self.missing = 0  # lockstep: commands of the current tick still to come
-        self.waiting: set[int] = set()  # lockstep: rows from which nothing has arrived this tick
         n, d = self.model.n, self.model.d
         self.n, self.d = n, d
         self.dt = self.spec.run.dt
         self.T = self.spec.run.ticks
-        self.p: FloatArray = self.model.positions0.copy()
-        self.U: FloatArray = np.zeros((n, d))
-        self.have = np.zeros(n, dtype=bool)
-        self.cmd_tick = np.full(n, -1, dtype=np.int64)
-        self.frozen = np.zeros(n, dtype=bool)
+        # the state is kept as plain floats (n rows of d): integrate() on floats costs a fraction
+        # of the numpy call overhead for a handful of agents, with the same numbers to the last bit
+        self.frame_rows: list[list[list[float]]] = self.model.frames.tolist()
+        self.p: list[list[float]] = self.model.positions0.tolist()  # world frame, m
+        self.U: list[Sequence[float]] = [(0.0,) * d] * n  # the agents' commands, local frames, m/s
+        self.have = [False] * n  # lockstep: the command of this tick is in
+        self.cmd_tick = [-1] * n  # real-time: tick of the newest command
+        self.frozen = [False] * n
         self.lost_at: dict[int, int] = {}
         self.alive: set[int] = set()
         self.reports: dict[int, codec.Report] = {}
@@ -145,7 +148,7 @@ class Coordinator:
         self.started = False
         self.finishing = False
         self.stop: _Stop | None = None
-        self.samples: list[FloatArray] = [self.p.copy()]
+        self.samples: list[list[list[float]]] = [self.p]  # never modified in place
         self.times: list[float] = [0.0]
         self.recorder: Any = None
         self.recording_part: str | None = None
@@ -317,11 +320,10 @@ class Coordinator:
             return
         self.frozen[row] = True
         self.lost_at[agent] = self.k
-        self.U[row] = 0.0
+        self.U[row] = (0.0,) * self.d
         if not self.have[row]:
             self.have[row] = True
             self.missing -= 1
-        self.waiting.discard(row)
         self.control_pub.put(codec.encode(codec.Control("lost", self.k, (agent,), "process lost")))
         print(f"formation coordinator: {message}; frozen in place", file=sys.stderr)
 
@@ -375,47 +377,50 @@ class Coordinator:
                     f"{self.config.wait_agents_s:g} s (started with the same --run-id and router?)")
             self._receive(recv())
 
-    def _publish_truth(self, k: int, positions: FloatArray, rows: Any = None) -> None:
-        """Put tick ``k``'s true positions (n, d) to every live agent (``rows``: only those)."""
+    def _publish_truth(self, k: int, positions: list[list[float]], rows: Any = None) -> None:
+        """Put tick ``k``'s true positions (n rows of d, m) to every live agent (``rows``: only those)."""
         t0 = time.perf_counter()
-        values = positions.tolist()
+        values = positions
         lost = sorted(self.lost_at)
         now = time.time()
-        mode = self.mode
-        payload = codec.truth_payload
-        for r in range(self.n) if rows is None else rows:
-            if not self.frozen[r]:
-                self.truth_pubs[r].put(payload(k, self.ids[r], values[r], now, lost, mode))
+        mode, ids, payload = self.mode, self.ids, codec.truth_payload
+        targets = [r for r in (range(self.n) if rows is None else rows) if not lost or not self.frozen[r]]
+        payloads = [payload(k, ids[r], values[r], now, lost, mode) for r in targets]  # all encoded, then all sent
+        pubs = self.truth_pubs
+        for r, data in zip(targets, payloads, strict=True):
+            pubs[r].put(data)
         self.counters.t_publish += time.perf_counter() - t0
 
-    def _advance(self, k: int) -> FloatArray:
+    def _advance(self, k: int) -> list[list[float]]:
         """The true state after tick ``k``: ``integrate`` on the stacked local commands."""
         t0 = time.perf_counter()
         frozen = self.frozen if self.lost_at else None
-        p_next = integrate(self.p, self.U, self.model.frames, self.dt, self.spec.control.max_speed, frozen)
-        if not np.abs(p_next).max() <= STATE_LIMIT:  # also catches NaN
+        p_next = integrate(self.p, self.U, self.frame_rows, self.dt, self.spec.control.max_speed, frozen)
+        limit = STATE_LIMIT
+        if not all(-limit <= x <= limit for row in p_next for x in row):  # also catches NaN
             raise RunError(f"the formation diverged at tick {k} (|p| > {STATE_LIMIT:g} m); is dt too large?")
         self.counters.t_integrate += time.perf_counter() - t0
         return p_next
 
-    def _step(self, k: int, p_next: FloatArray) -> None:
+    def _step(self, k: int, p_next: list[list[float]]) -> None:
         """Bookkeeping of tick ``k`` -> ``k + 1``: keep the sample, record, progress, checkpoint."""
         t1 = time.perf_counter()
         if self.recorder is not None:
             wall = time.time() if self.mode == "realtime" else None
-            self._record(k, self.p, (p_next - self.p) / self.dt, wall)
+            p = np.array(self.p)
+            self._record(k, p, (np.array(p_next) - p) / self.dt, wall)
             if k % self.progress_every == 0:
                 self._record_agent_stats(k)
         self.p = p_next
         self.k = k + 1
         if self.k % self.config.stride == 0 or self.k == self.T:
-            self.samples.append(self.p)  # a fresh array from integrate (never modified in place)
+            self.samples.append(self.p)  # fresh lists from integrate (never modified in place)
             self.times.append(self.k * self.dt)
         now = time.perf_counter()
         if now >= self.next_progress or self.k == self.T:  # at most 10 updates a second
             self.next_progress = now + 0.1
             if self.bar.enabled:
-                self.bar.update(self.k, float(np.max(np.abs(distance_errors(self.model, self.p)))))
+                self.bar.update(self.k, float(np.max(np.abs(distance_errors(self.model, np.array(self.p))))))
         if now >= self.next_checkpoint:
             self._write_trajectory()
             self.next_checkpoint = time.perf_counter() + CHECKPOINT_S
@@ -431,31 +436,23 @@ class Coordinator:
         self.next_checkpoint = time.perf_counter() + CHECKPOINT_S
         c = self.counters
         self._publish_truth(0, self.p)
-        rows = self.command_rows
-        pending: list[tuple[str, bytes]] = []
+        on_command = self._on_command
         for k in range(self.T):
             self.k = k
-            self.have[:] = self.frozen
+            self.have = list(self.frozen)
             self.missing = self.n - len(self.lost_at)
-            self.waiting = {r for r in range(self.n) if not self.frozen[r]}
             t0 = time.perf_counter()
             last_put = t0
             while self.missing and self.stop is None:
                 sample = recv()
                 key = str(sample.key_expr)
-                if key != wake_key:
-                    # collect; decode once every live agent has sent something (less work per wake-up)
-                    pending.append((key, sample.payload.to_bytes()))
-                    self.waiting.discard(rows.get(key, -1))
-                    if not self.waiting:
-                        self._decode_pending(pending)
+                if key != wake_key:  # decoded at once: only the last command of a tick delays the next
+                    on_command(key, sample.payload.to_bytes(), 0.0)
                     continue
                 self._events()
-                if not self.waiting:  # a lost agent may have been the last one waited for
-                    self._decode_pending(pending)
                 now = time.perf_counter()
                 if now - t0 > self.config.tick_timeout_s:
-                    missing = [self.ids[r] for r in np.flatnonzero(~self.have)]
+                    missing = [self.ids[r] for r in range(self.n) if not self.have[r]]
                     raise RunError(f"tick {k}: no command from agent(s) {', '.join(map(str, missing))} within "
                                    f"{self.config.tick_timeout_s:g} s")
                 if now - last_put > RESEND_AFTER_S:
@@ -469,15 +466,8 @@ class Coordinator:
                 self._publish_truth(k + 1, p_next)  # first: the agents work while we do the bookkeeping
             self._step(k, p_next)
 
-    def _decode_pending(self, pending: list[tuple[str, bytes]]) -> None:
-        """Lockstep: decode the collected command payloads; wait again for rows still without one."""
-        for key, data in pending:
-            self._on_command(key, data, 0.0)
-        pending.clear()
-        self.waiting = {r for r in range(self.n) if not self.have[r]}
-
     def _resend_missing(self, k: int) -> None:
-        rows = [int(r) for r in np.flatnonzero(~self.have)]
+        rows = [r for r in range(self.n) if not self.have[r]]
         self._publish_truth(k, self.p, rows)
         self.counters.resends += len(rows)
 
@@ -541,12 +531,13 @@ class Coordinator:
         stop = self.stop
         completed = stop is None and self.k == self.T
         if self.times[-1] != self.k * self.dt:  # an early stop: keep the last state
-            self.samples.append(self.p.copy())
+            self.samples.append(self.p)
             self.times.append(self.k * self.dt)
         reason = "run complete" if stop is None else stop.message
         self._collect_reports("end" if completed else "abort", reason)
         if self.recorder is not None:
-            self._record(self.k, self.p, np.zeros_like(self.p), time.time() if self.mode == "realtime" else None)
+            self._record(self.k, np.array(self.p), np.zeros((self.n, self.d)),
+                         time.time() if self.mode == "realtime" else None)
             self._event(f"run end: {reason}")
         self._close_recorder()
         summary = self._summary(wall, completed, stop)
@@ -574,7 +565,7 @@ class Coordinator:
         p = np.array(self.samples)
         if t[-1] != self.k * self.dt:
             t = np.append(t, self.k * self.dt)
-            p = np.concatenate([p, self.p[None]], axis=0)
+            p = np.concatenate([p, np.array(self.p)[None]], axis=0)
         write_trajectory(self.config.out_dir, t, p, self.model.ids)
 
     def _summary(self, wall: float, completed: bool, stop: _Stop | None) -> dict[str, Any]:

@@ -3,10 +3,17 @@
 ``p_i(k+1) = p_i(k) + dt * sat(R_i u_i(k))`` where ``R_i`` (d, d) rotates agent ``i``'s local
 command into the world frame and ``sat`` optionally limits the speed to ``max_speed`` (m/s,
 norm saturation, the same in any frame). Exact for a single integrator with piecewise-constant
-input. The coordinator and the reference simulator both call :func:`integrate`.
+input. The coordinator and the reference simulator both call :func:`integrate`: the reference on
+numpy arrays, the coordinator on plain Python floats (numpy's fixed cost per call dominates for a
+handful of agents). Every sum is accumulated explicitly in index order, so both evaluations do the
+same IEEE operations in the same order and agree to the last bit (``tests/test_law_evaluations.py``).
 """
 
 from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from typing import overload
 
 import numpy as np
 from numpy.typing import NDArray
@@ -31,33 +38,81 @@ def world_to_local(frames: FloatArray, vectors: FloatArray) -> FloatArray:
 
     ``(R^T v)_a = sum_b R[b, a] v[b]``, accumulated over ``b`` in order (see :func:`local_to_world`).
     """
-    rows = frames[..., None, :, :]  # (..., 1, d, d)
-    out: FloatArray = vectors[..., 0, None] * rows[..., 0, :]
+    out: FloatArray = vectors[..., 0, None] * frames[..., None, 0, :]  # row b of R_i, broadcast over the slots
     for b in range(1, vectors.shape[-1]):
-        out = out + vectors[..., b, None] * rows[..., b, :]
+        out = out + vectors[..., b, None] * frames[..., None, b, :]
     return out
+
+
+#: Smallest positive double: the speed a zero velocity is divided by in :func:`saturate`.
+TINY = float(np.finfo(float).tiny)
+#: Rows of floats: one agent per row (positions, commands, or the rows of a frame).
+Rows = Sequence[Sequence[float]]
 
 
 def saturate(velocity: FloatArray, max_speed: float | None) -> FloatArray:
     """Scale each row of ``velocity`` (n, d) down to norm ``max_speed`` where it is faster."""
     if max_speed is None:
         return velocity
-    speed = np.linalg.norm(velocity, axis=-1, keepdims=True)
-    scale = np.minimum(1.0, max_speed / np.maximum(speed, np.finfo(float).tiny))
-    out: FloatArray = velocity * scale
+    square = velocity[..., 0] * velocity[..., 0]
+    for a in range(1, velocity.shape[-1]):
+        square = square + velocity[..., a] * velocity[..., a]
+    scale = np.minimum(1.0, max_speed / np.maximum(np.sqrt(square), TINY))
+    out: FloatArray = velocity * scale[..., None]
     return out
 
 
+@overload
+def integrate(positions: FloatArray, commands_local: FloatArray, frames: FloatArray, dt: float,
+              max_speed: float | None = None, frozen: NDArray[np.bool_] | None = None) -> FloatArray: ...
+
+
+@overload
+def integrate(positions: Rows, commands_local: Rows, frames: Sequence[Rows], dt: float,
+              max_speed: float | None = None, frozen: Sequence[bool] | None = None) -> list[list[float]]: ...
+
+
 def integrate(
-    positions: FloatArray, commands_local: FloatArray, frames: FloatArray, dt: float,
-    max_speed: float | None = None, frozen: NDArray[np.bool_] | None = None,
-) -> FloatArray:
-    """One period of the true kinematics. ``positions`` (n, d) m, ``commands_local`` (n, d) m/s.
+    positions: FloatArray | Rows, commands_local: FloatArray | Rows, frames: FloatArray | Sequence[Rows],
+    dt: float, max_speed: float | None = None, frozen: NDArray[np.bool_] | Sequence[bool] | None = None,
+) -> FloatArray | list[list[float]]:
+    """One period of the true kinematics. ``positions`` (n, d) m, ``commands_local`` (n, d) m/s,
+    ``frames`` (n, d, d) the agents' ``R_i``.
 
     ``frozen`` (n,) marks agents that do not move (a lost agent under ``on_agent_loss = "freeze"``).
+    With ``positions`` a numpy array every argument is an array and so is the result; otherwise
+    they are nested sequences of floats and the result is n lists of d floats.
     """
+    if not isinstance(positions, np.ndarray):
+        return _integrate_floats(positions, commands_local, frames, dt, max_speed, frozen)  # type: ignore[arg-type]
+    commands_local, frames = np.asarray(commands_local), np.asarray(frames)
     velocity = saturate(local_to_world(frames, commands_local), max_speed)
     if frozen is not None:
-        velocity = np.where(frozen[:, None], 0.0, velocity)
+        velocity = np.where(np.asarray(frozen)[:, None], 0.0, velocity)
     out: FloatArray = positions + dt * velocity
+    return out
+
+
+def _integrate_floats(positions: Rows, commands_local: Rows, frames: Sequence[Rows], dt: float,
+                      max_speed: float | None, frozen: Sequence[bool] | None) -> list[list[float]]:
+    """:func:`integrate` on floats: the operations of the array version, in the same order."""
+    if max_speed is None and frozen is None and len(positions[0]) == 2:  # the common case, unrolled
+        return [[px + dt * (ux * r00 + uy * r01), py + dt * (ux * r10 + uy * r11)]
+                for (px, py), (ux, uy), ((r00, r01), (r10, r11)) in zip(positions, commands_local, frames, strict=True)]
+    out = []
+    for r, (p, u, rot) in enumerate(zip(positions, commands_local, frames, strict=True)):
+        dims = range(len(p))
+        if frozen is not None and frozen[r]:
+            out.append([p[a] + dt * 0.0 for a in dims])
+            continue
+        v = [u[0] * rot[a][0] for a in dims]  # local_to_world: sum_b u_b R[:, b], b in order
+        for b in dims[1:]:
+            v = [v[a] + u[b] * rot[a][b] for a in dims]
+        if max_speed is not None:
+            square = v[0] * v[0]
+            for a in dims[1:]:
+                square = square + v[a] * v[a]
+            scale = min(1.0, max_speed / max(math.sqrt(square), TINY))
+            v = [x * scale for x in v]
+        out.append([p[a] + dt * v[a] for a in dims])
     return out

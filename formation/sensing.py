@@ -16,6 +16,9 @@ nothing since they are independent.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+from typing import overload
+
 import numpy as np
 from numpy.typing import NDArray
 
@@ -56,41 +59,118 @@ def hold_readings(held: FloatArray, fresh: FloatArray, delivered: BoolArray) -> 
     return out
 
 
-def measure(frames: FloatArray, own: FloatArray, readings: FloatArray, noise: FloatArray) -> FloatArray:
+#: One agent's k vectors of d floats (k rows).
+Vectors = Sequence[Sequence[float]]
+
+
+@overload
+def measure(frames: FloatArray, own: FloatArray, readings: FloatArray, noise: FloatArray) -> FloatArray: ...
+
+
+@overload
+def measure(frames: Vectors, own: Sequence[float], readings: Vectors, noise: Vectors) -> list[list[float]]: ...
+
+
+def measure(frames: FloatArray | Vectors, own: FloatArray | Sequence[float], readings: FloatArray | Vectors,
+            noise: FloatArray | Vectors) -> FloatArray | list[list[float]]:
     """Relative measurements in the local frame.
 
     ``frames`` (..., d, d) the agents' ``R_i``; ``own`` (..., d) true own positions; ``readings``
     (..., k, d) world positions of the neighbours as received; ``noise`` (..., k, d), metres.
     Returns ``z`` (..., k, d) = ``R_i^T (readings - own) + noise``.
+
+    With ``frames`` a numpy array, the arguments are arrays (any batch). Otherwise they are one
+    agent's plain floats (``frames`` d rows of d, ``own`` d, ``readings`` and ``noise`` k rows
+    of d) and the result is k lists of d floats, computed with the same operations in the same
+    order as :func:`formation.kinematics.world_to_local` (so bit for bit the same numbers).
     """
-    out: FloatArray = world_to_local(frames, readings - own[..., None, :]) + noise
-    return out
+    if isinstance(frames, np.ndarray):
+        rel = np.asarray(readings) - np.asarray(own)[..., None, :]
+        out: FloatArray = world_to_local(frames, rel) + noise
+        return out
+    rows = frames
+    if len(own) == 2:  # the common case, unrolled: (x - p) . R[:, a] summed over b in order, + noise
+        (px, py), ((r00, r01), (r10, r11)) = own, rows
+        return [[(x - px) * r00 + (y - py) * r10 + wx, (x - px) * r01 + (y - py) * r11 + wy]
+                for (x, y), (wx, wy) in zip(readings, noise, strict=True)]
+    dims = range(len(own))
+    z = []
+    for x, w in zip(readings, noise, strict=True):
+        v = [x[b] - own[b] for b in dims]
+        acc = [v[0] * rows[0][a] for a in dims]
+        for b in dims[1:]:
+            acc = [acc[a] + v[b] * rows[b][a] for a in dims]
+        z.append([acc[a] + w[a] for a in dims])
+    return z
+
+
+#: Ticks of random numbers a :class:`Sensor` draws at once (the same numbers as one draw per tick).
+DRAW_BLOCK = 256
 
 
 class Sensor:
-    """The sensor of one agent process (the reference simulator uses the same functions, batched)."""
+    """The sensor of one agent process, on plain floats (the reference simulator uses the same
+    functions, batched on arrays; both give the same numbers to the last bit).
+
+    ``lost_count`` (k,) counts the readings of each neighbour slot that were not delivered
+    (emulated loss, or not arrived in real time), ``lost_total`` is their sum, and ``delivered``
+    (k,) says which readings of the last tick were delivered (the others were held).
+    """
 
     def __init__(self, frame: FloatArray, streams: SensorStreams) -> None:
+        k, d = streams.k, streams.d
         self.frame = frame
         self.streams = streams
-        self.held: FloatArray | None = None
-        self.lost_count = np.zeros(streams.k, dtype=np.int64)
+        self._rows: list[list[float]] = frame.tolist()
+        self.held: list[Sequence[float]] | None = None
+        self.lost_count = [0] * k
+        self.lost_total = 0
+        self.delivered = [True] * k
+        self._all = [True] * k
+        self._noise: list[list[list[float]]] = [[[0.0] * d for _ in range(k)]]
+        self._delivered: list[list[bool]] = [self._all]
+        self._complete = [True]
+        self._random = streams.sigma > 0.0 or streams.loss > 0.0
+        self._next = DRAW_BLOCK if self._random else 0
 
-    def sense(self, tick: int, own: FloatArray, fresh: FloatArray, arrived: BoolArray | None = None) -> FloatArray:
-        """``z`` (k, d) for tick ``tick`` from ``own`` (d,) and ``fresh`` (k, d) neighbour positions.
+    def _draw(self) -> tuple[list[list[float]], list[bool], bool]:
+        """This tick's noise (k rows of d, m), delivered flags (k,) and whether all are delivered."""
+        if not self._random:
+            return self._noise[0], self._all, True
+        b = self._next
+        if b == DRAW_BLOCK:
+            noise, lost = self.streams.draw(DRAW_BLOCK)
+            self._noise = noise.tolist()
+            self._delivered = (~lost).tolist()
+            self._complete = [all(row) for row in self._delivered]
+            b = 0
+        self._next = b + 1
+        return self._noise[b], self._delivered[b], self._complete[b]
 
-        ``arrived`` (k,) marks readings the network really delivered (real-time mode); a reading
-        that did not arrive is held like an emulated loss. At tick 0 nothing is held yet, so a
-        reading that did not arrive there is an error of the caller.
+    def sense(self, tick: int, own: Sequence[float], fresh: Sequence[Sequence[float]],
+              arrived: Sequence[bool] | None = None) -> list[list[float]]:
+        """``z`` (k rows of d floats, m) for tick ``tick`` from ``own`` (d,) and ``fresh`` (k, d)
+        neighbour positions (world frame, m).
+
+        ``arrived`` (k,) marks readings the network really delivered (``None``: all of them); a
+        reading that did not arrive is held like an emulated loss. At tick 0 nothing is held yet,
+        so a reading that did not arrive there is an error of the caller.
         """
-        noise, lost = self.streams.draw(1)
-        delivered = ~lost[0]
-        if arrived is not None:
-            delivered &= arrived
-        if self.held is None or tick == 0:
-            delivered = np.ones_like(delivered) if arrived is None else arrived.copy()
+        noise, delivered, complete = self._draw()
+        if self.held is None or tick == 0:  # nothing to hold yet: no emulated loss
+            delivered, complete = self._all, True
             if self.held is None:
-                self.held = fresh.copy()
-        self.lost_count += ~delivered
-        self.held = hold_readings(self.held, fresh, delivered)
-        return measure(self.frame, own, self.held, noise[0])
+                self.held = list(fresh)
+        if arrived is not None:
+            delivered = [ok and came for ok, came in zip(delivered, arrived, strict=True)]
+            complete = complete and all(arrived)
+        if complete:
+            self.held = list(fresh)
+        else:
+            self.held = [x if ok else h for x, h, ok in zip(fresh, self.held, delivered, strict=True)]
+            for s, ok in enumerate(delivered):
+                if not ok:
+                    self.lost_count[s] += 1
+                    self.lost_total += 1
+        self.delivered = delivered
+        return measure(self._rows, own, self.held, noise)

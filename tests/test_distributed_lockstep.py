@@ -2,8 +2,10 @@
 
 Each test starts ``formation run`` (a router, a coordinator and one OS process per agent) and
 compares the trajectory with :func:`formation.reference.simulate` on the same spec: the two
-share the control law and the random streams, so the maximum difference must be at rounding
-level (< 1e-9 m), noise, delay and loss included.
+share the control law and the random streams, noise, delay and loss included. The contract is a
+maximum difference below 1e-9 m; since the processes evaluate the law, the sensor and the
+kinematics on floats with the same operations in the same order as the reference does on arrays,
+the tests require the trajectories to be identical (difference 0.0).
 """
 
 from __future__ import annotations
@@ -48,7 +50,8 @@ def assert_matches_reference(spec: Path, out: Path) -> None:
     ref = reference(spec)
     assert p.shape == ref.p.shape
     np.testing.assert_array_equal(t, ref.t)
-    assert float(np.max(np.abs(p - ref.p))) < TOL
+    assert float(np.max(np.abs(p - ref.p))) < TOL  # the contract
+    np.testing.assert_array_equal(p, ref.p)  # what the implementation gives: the same numbers
     s = summary(out)
     assert s["backend"] == "zenoh"
     assert s["ticks"] == ref.ticks
@@ -120,7 +123,7 @@ def test_lemma2_frames_of_non_orientation_agents_do_not_change_the_trajectory(tm
     assert done.returncode == 0, done.stderr
     _, p, _ = trajectory(out)
     ref = reference(aligned)  # world-aligned frames: an independent computation
-    assert float(np.max(np.abs(p - ref.p))) < TOL
+    assert float(np.max(np.abs(p - ref.p))) < TOL  # equal up to the rounding of other rotations
     assert float(np.max(np.abs(p[-1] - p[0]))) > 0.1  # and the agents did move
 
 

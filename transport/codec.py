@@ -10,6 +10,10 @@ fields are ignored, so a newer sender can add optional fields without a version 
 
 Units: positions in metres (world frame), commands in m/s (the sender's local frame), ``ts``
 wall-clock seconds since the epoch (``time.time()`` of the sender).
+
+The records of the per-tick messages (:class:`Truth`, :class:`Position`, :class:`Command`) are
+named tuples, which are several times cheaper to build than frozen dataclasses; the rare ones
+(:class:`Control`, :class:`Report`) are frozen dataclasses.
 """
 
 from __future__ import annotations
@@ -17,7 +21,7 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, NamedTuple
 
 import msgpack
 
@@ -42,8 +46,7 @@ class MessageError(ValueError):
     """A payload that does not decode or does not have the expected shape (it is dropped)."""
 
 
-@dataclass(frozen=True, slots=True)
-class Truth:
+class Truth(NamedTuple):
     """Coordinator -> agent ``agent``: its true world position (m) at tick ``tick``.
 
     ``lost`` lists agents the coordinator has declared lost (frozen) so far; ``mode`` is the
@@ -58,8 +61,7 @@ class Truth:
     mode: str = "lockstep"
 
 
-@dataclass(frozen=True, slots=True)
-class Position:
+class Position(NamedTuple):
     """Reply of agent ``agent``'s queryable: its world position (m) at tick ``tick``."""
 
     tick: int
@@ -67,8 +69,7 @@ class Position:
     position: tuple[float, ...]
 
 
-@dataclass(frozen=True, slots=True)
-class Command:
+class Command(NamedTuple):
     """Agent ``agent`` -> coordinator: velocity command (m/s, agent's local frame) for ``tick``.
 
     ``stale`` and ``lost`` are the agent's running counts of stale and lost neighbour readings
@@ -239,11 +240,10 @@ def decode_truth(data: bytes, d: int, agent: int | None = None) -> Truth:
     """Decode a :class:`Truth` for an agent in ``d`` dimensions (``agent``: the expected id)."""
     doc: Any = _fast_doc(data, "truth")
     if doc is not None:
-        k, i, ts, lost, mode = doc.get("k"), doc.get("i"), doc.get("ts"), doc.get("lost"), doc.get("m")
-        p = _fast_vector(doc.get("p"), d)
-        if (p is not None and _fast_tick(k) and _fast_agent(i, agent) and type(ts) is float and -_INF < ts < _INF
-                and type(lost) is list and not lost and (mode == "lockstep" or mode == "realtime")):
-            return Truth(k, i, p, ts, (), mode)
+        ts, lost, mode, p = doc.get("ts"), doc.get("lost"), doc.get("m"), doc.get("p")
+        if (_fast_head(doc, agent) and type(ts) is float and -_INF < ts < _INF and type(lost) is list and not lost
+                and (mode == "lockstep" or mode == "realtime") and _fast_vector(p, d)):
+            return Truth(doc["k"], doc["i"], tuple(p), ts, (), mode)
     return _decode_truth_checked(data, d, agent)
 
 
@@ -260,10 +260,9 @@ def decode_position(data: bytes, d: int, agent: int | None = None) -> Position:
     """Decode a :class:`Position` reply (``agent``: the queried neighbour's id)."""
     doc: Any = _fast_doc(data, "position")
     if doc is not None:
-        k, i = doc.get("k"), doc.get("i")
-        p = _fast_vector(doc.get("p"), d)
-        if p is not None and _fast_tick(k) and _fast_agent(i, agent):
-            return Position(k, i, p)
+        p = doc.get("p")
+        if _fast_head(doc, agent) and _fast_vector(p, d):
+            return Position(doc["k"], doc["i"], tuple(p))
     return _decode_position_checked(data, d, agent)
 
 
@@ -276,11 +275,10 @@ def decode_command(data: bytes, d: int, agent: int | None = None) -> Command:
     """Decode a :class:`Command` (``agent``: the id in the key it arrived on)."""
     doc: Any = _fast_doc(data, "command")
     if doc is not None:
-        k, i, ts, st, lo = doc.get("k"), doc.get("i"), doc.get("ts"), doc.get("st", 0), doc.get("lo", 0)
-        u = _fast_vector(doc.get("u"), d)
-        if (u is not None and _fast_tick(k) and _fast_agent(i, agent) and type(ts) is float and -_INF < ts < _INF
-                and type(st) is int and 0 <= st <= _COUNT_MAX and type(lo) is int and 0 <= lo <= _COUNT_MAX):
-            return Command(k, i, u, ts, st, lo)
+        ts, st, lo, u = doc.get("ts"), doc.get("st", 0), doc.get("lo", 0), doc.get("u")
+        if (_fast_head(doc, agent) and type(ts) is float and -_INF < ts < _INF and type(st) is int
+                and 0 <= st <= _COUNT_MAX and type(lo) is int and 0 <= lo <= _COUNT_MAX and _fast_vector(u, d)):
+            return Command(doc["k"], doc["i"], tuple(u), ts, st, lo)
     return _decode_command_checked(data, d, agent)
 
 
@@ -303,10 +301,8 @@ _unpackb = msgpack.unpackb
 
 
 def _fast_doc(data: bytes, kind: str) -> dict[str, Any] | None:
-    if len(data) > MAX_SMALL_PAYLOAD:
-        return None
     try:
-        doc = _unpackb(data)
+        doc = _unpackb(data) if len(data) <= MAX_SMALL_PAYLOAD else None
     except Exception:
         return None
     if type(doc) is not dict or doc.get("t") != kind:
@@ -315,23 +311,22 @@ def _fast_doc(data: bytes, kind: str) -> dict[str, Any] | None:
     return doc if type(v) is int and v == SCHEMA_VERSION else None
 
 
-def _fast_tick(k: Any) -> bool:
-    return type(k) is int and 0 <= k <= MAX_TICK
+def _fast_head(doc: dict[str, Any], agent: int | None) -> bool:
+    """Whether the tick ``"k"`` and the agent id ``"i"`` are valid (``agent``: the expected id)."""
+    k, i = doc.get("k"), doc.get("i")
+    return (type(k) is int and 0 <= k <= MAX_TICK and type(i) is int
+            and (i == agent if agent is not None else 1 <= i <= MAX_AGENT_ID))
 
 
-def _fast_agent(i: Any, expected: int | None) -> bool:
-    return type(i) is int and (i == expected if expected is not None else 1 <= i <= MAX_AGENT_ID)
-
-
-def _fast_vector(value: Any, d: int) -> tuple[float, ...] | None:
+def _fast_vector(value: Any, d: int) -> bool:
+    """Whether ``value`` is a list of ``d`` floats within the limits (msgpack decodes every float
+    it is sent as a Python float; integers and anything else go to the checked decoders)."""
     if type(value) is not list or len(value) != d:
-        return None
-    low, high = -VALUE_LIMIT, VALUE_LIMIT
-    for x in value:
-        t = type(x)
-        if not (t is float or t is int) or not low <= x <= high:
-            return None
-    return tuple(map(float, value))
+        return False
+    for x in value:  # noqa: SIM110 (a loop is faster than all() over a generator)
+        if type(x) is not float or not -VALUE_LIMIT <= x <= VALUE_LIMIT:  # NaN fails the comparison
+            return False
+    return True
 
 
 def decode_control(data: bytes) -> Control:
