@@ -395,10 +395,9 @@ class AgentProcess:
     def _lockstep_round(self, k: int, own: tuple[float, ...], t0: float) -> None:
         need = k - self.tau if k > self.tau else 0
         params = f"tick={need}"
-        nbr_ids, lost = self.nbr_ids, self.lost
-        todo = [s for s in range(self.k) if nbr_ids[s] not in lost] if lost else list(range(self.k))
-        complete = not lost  # every neighbour answers (none is lost)
-        queriers = self.slot_queriers
+        nbr_ids, queriers = self.nbr_ids, self.slot_queriers
+        todo = [s for s in range(self.k) if nbr_ids[s] not in self.lost] if self.lost else list(range(self.k))
+        got: set[int] = set()  # the slots whose reading for tick ``need`` arrived
         while todo:
             handlers = [(s, queriers[s].get(parameters=params)) for s in todo]
             raw = []
@@ -408,8 +407,8 @@ class AgentProcess:
                     if sample is not None:
                         raw.append((s, sample.payload.to_bytes()))
                         break
-            answered = {s for s, data in raw if self._take(s, data, need, exact=True)}  # decode once all are in
-            todo = [s for s in todo if s not in answered and nbr_ids[s] not in self.lost]
+            got.update(s for s, data in raw if self._take(s, data, need, exact=True))  # decode once all are in
+            todo = [s for s in todo if s not in got and nbr_ids[s] not in self.lost]
             if todo:  # no answer (the neighbour is restarting, or lost: the coordinator will say so)
                 self.stats.retries += len(todo)
                 time.sleep(RETRY_DELAY_S)
@@ -417,10 +416,9 @@ class AgentProcess:
                 if self.ended is not None:
                     return  # the run was stopped (e.g. aborted because that neighbour was lost)
                 todo = [s for s in todo if nbr_ids[s] not in self.lost]
-                complete = complete and not self.lost
         t1 = time.perf_counter()
         self.stats.t_wait += t1 - t0
-        arrived = None if complete else [j not in self.lost for j in nbr_ids]
+        arrived = None if len(got) == self.k else [s in got for s in range(self.k)]  # lost neighbours are held
         self._measure_and_command(k, own, arrived, t1)
 
     def _take(self, slot: int, data: bytes, need: int, exact: bool) -> bool:

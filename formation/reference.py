@@ -24,12 +24,12 @@ from numpy.typing import NDArray
 from formation.control import control_command
 from formation.kinematics import integrate
 from formation.model import FormationModel
-from formation.sensing import SensorStreams, hold_readings, measure
+from formation.sensing import DRAW_BLOCK, SensorStreams, hold_readings, measure
 
 FloatArray = NDArray[np.float64]
 
-#: Ticks of random numbers drawn per block.
-BLOCK = 256
+#: Ticks of random numbers drawn per block (as the agents' sensors do).
+BLOCK = DRAW_BLOCK
 
 
 @dataclass(frozen=True)

@@ -119,9 +119,8 @@ class Sensor:
 
     def __init__(self, frame: FloatArray, streams: SensorStreams) -> None:
         k, d = streams.k, streams.d
-        self.frame = frame
         self.streams = streams
-        self._rows: list[list[float]] = frame.tolist()
+        self._rows: list[list[float]] = frame.tolist()  # R_i (d, d), the agent's true frame
         self.held: list[Sequence[float]] | None = None
         self.lost_count = [0] * k
         self.lost_total = 0

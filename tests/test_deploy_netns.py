@@ -290,6 +290,11 @@ def test_realtime_survives_a_link_outage_and_recovers(testbed: None, cluster: Cl
     agents = summary["agents"]
     missed = {i: agents[str(i)]["stale_readings"] + agents[str(i)]["lost_readings"] for i in (1, 2, 3, 4)}
     stale_commands = {i: agents[str(i)]["stale_commands"] for i in (1, 2, 3, 4)}
+    # the agents on the live side kept getting their truth feed on time through the outage (the
+    # router's queue towards the dead link did not hold their messages back; measured: 7-16 ms)
+    truth_max_ms = {i: agents[str(i)]["truth_latency_ms"]["max"] for i in (1, 2)}
+    print(f"truth latency max of agents 1, 2: {truth_max_ms} ms")
+    assert all(v < 0.25 * 1e3 * outage for v in truth_max_ms.values()), (truth_max_ms, outage)
     # ~1 s without the router at 100 Hz: far more than 50 missed readings and stale commands each
     for i in (3, 4):
         assert missed[i] >= 50, (missed, stale_commands, outage)
