@@ -156,9 +156,9 @@ def wait_port(port: int, proc: subprocess.Popen[Any], timeout: float = 20.0) -> 
 
 
 @contextlib.contextmanager
-def router() -> Iterator[str]:
-    """A ``formation router`` process on a free loopback port; yields its endpoint."""
-    port = free_port()
+def router(ports: tuple[int, int] = PORT_RANGE) -> Iterator[str]:
+    """A ``formation router`` process on a free loopback port in ``ports``; yields its endpoint."""
+    port = free_port(ports)
     endpoint = f"tcp/127.0.0.1:{port}"
     proc = subprocess.Popen(formation("router", "--listen", endpoint, "--quiet"))
     try:
@@ -213,3 +213,25 @@ class TruthWatcher:
 def kill_quietly(pid: int, signum: int = signal.SIGKILL) -> None:
     with contextlib.suppress(ProcessLookupError):
         os.kill(pid, signum)
+
+
+def start_run(spec: Path, out: Path, endpoint: str, run_id: str, *extra: str) -> subprocess.Popen[str]:
+    """``formation run SPEC --out OUT`` on the router at ``endpoint`` (stdout and stderr piped)."""
+    return subprocess.Popen(formation("run", str(spec), "--out", str(out), "--connect", endpoint, "--run-id", run_id,
+                                      "--quiet", *extra), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+@contextlib.contextmanager
+def watched_run(spec: Path, out: Path, run_id: str, *extra: str,
+                ports: tuple[int, int] = PORT_RANGE) -> Iterator[tuple[subprocess.Popen[str], TruthWatcher]]:
+    """A run (:func:`start_run`) on a router of its own (a port in ``ports``), and a
+    :class:`TruthWatcher` on its truth feed; on leaving, the watcher is closed and the run and the
+    router are stopped."""
+    with router(ports) as endpoint:
+        watcher = TruthWatcher(endpoint, run_id)
+        run = start_run(spec, out, endpoint, run_id, *extra)
+        try:
+            yield run, watcher
+        finally:
+            watcher.close()
+            stop(run)

@@ -6,8 +6,6 @@ Loopback ports of the recording tests: 27400-27999.
 from __future__ import annotations
 
 import os
-import random
-import socket
 import subprocess
 import sys
 from dataclasses import dataclass, field
@@ -17,21 +15,15 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from tests.distributed_support import free_port as shared_free_port
+
 PORT_RANGE = (27400, 27999)
 ROOT = Path(__file__).resolve().parent.parent
 
 
 def free_port() -> int:
     """A free loopback TCP port in the recording tests' range."""
-    for _ in range(500):
-        port = random.randint(*PORT_RANGE)
-        with socket.socket() as s:
-            try:
-                s.bind(("127.0.0.1", port))
-            except OSError:
-                continue
-            return port
-    raise RuntimeError("no free port in 27400-27999")
+    return shared_free_port(PORT_RANGE)
 
 
 def formation(*args: str) -> list[str]:

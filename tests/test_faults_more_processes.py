@@ -14,12 +14,10 @@ Ports 57400-57999 (this file's range). Expected trajectories come from the refer
 
 from __future__ import annotations
 
-import contextlib
 import re
 import signal
 import subprocess
 import time
-from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -35,11 +33,13 @@ from tests.distributed_support import (
     kill_quietly,
     new_run_id,
     reference,
+    start_run,
     stop,
     summary,
     trajectory,
     wait_gone,
     wait_port,
+    watched_run,
     write_spec,
 )
 from tests.distributed_support import free_port as shared_free_port
@@ -58,21 +58,6 @@ def start_router(endpoint: str) -> subprocess.Popen[bytes]:
     proc = subprocess.Popen(formation("router", "--listen", endpoint, "--quiet"))
     wait_port(int(endpoint.rsplit(":", 1)[1]), proc)
     return proc
-
-
-@contextlib.contextmanager
-def router() -> Iterator[str]:
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    proc = start_router(endpoint)
-    try:
-        yield endpoint
-    finally:
-        stop(proc)
-
-
-def start_run(spec: Path, out: Path, endpoint: str, run_id: str, *extra: str) -> subprocess.Popen[str]:
-    return subprocess.Popen(formation("run", str(spec), "--out", str(out), "--connect", endpoint, "--run-id", run_id,
-                                      "--quiet", *extra), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
 def descendants(pid: int) -> list[int]:
@@ -103,18 +88,12 @@ def test_sigkilled_agent_in_a_recorded_run_leaves_a_valid_recording(tmp_path: Pa
     spec = write_spec(tmp_path, "rectangle_2d", ticks=LONG)
     out = tmp_path / "out"
     run_id = new_run_id("krec")
-    with router() as endpoint:
-        watcher = TruthWatcher(endpoint, run_id)
-        run = start_run(spec, out, endpoint, run_id)
-        try:
-            victim = find_child(run.pid, "--id", "3")
-            watcher.wait_tick(100)
-            kids = descendants(run.pid)
-            kill_quietly(victim)
-            _, err = run.communicate(timeout=90)
-        finally:
-            watcher.close()
-            stop(run)
+    with watched_run(spec, out, run_id, ports=PORTS) as (run, watcher):
+        victim = find_child(run.pid, "--id", "3")
+        watcher.wait_tick(100)
+        kids = descendants(run.pid)
+        kill_quietly(victim)
+        _, err = run.communicate(timeout=90)
     assert run.returncode == 3, err
     assert re.search(r"^formation: error: agent 3 lost at tick (\d+) \(on_agent_loss = 'abort'\)$", err, re.M), err
     assert not wait_gone(kids, 5.0)
@@ -134,21 +113,15 @@ def test_sigkilled_coordinator_under_run_stops_everything_with_a_message(tmp_pat
     spec = write_spec(tmp_path, "rectangle_2d", ticks=LONG)
     out = tmp_path / "out"
     run_id = new_run_id("kcoord")
-    with router() as endpoint:
-        watcher = TruthWatcher(endpoint, run_id)
-        run = start_run(spec, out, endpoint, run_id)
-        try:
-            coordinator = find_child(run.pid, "coordinator")
-            find_child(run.pid, "--id", "4")
-            watcher.wait_tick(100)
-            kids = descendants(run.pid)
-            killed_at = time.monotonic()
-            kill_quietly(coordinator)
-            _, err = run.communicate(timeout=60)
-            elapsed = time.monotonic() - killed_at
-        finally:
-            watcher.close()
-            stop(run)
+    with watched_run(spec, out, run_id, ports=PORTS) as (run, watcher):
+        coordinator = find_child(run.pid, "coordinator")
+        find_child(run.pid, "--id", "4")
+        watcher.wait_tick(100)
+        kids = descendants(run.pid)
+        killed_at = time.monotonic()
+        kill_quietly(coordinator)
+        _, err = run.communicate(timeout=60)
+        elapsed = time.monotonic() - killed_at
     assert run.returncode == 128 + signal.SIGKILL
     assert elapsed < 10.0  # the agents notice (liveliness, 2 s grace) and leave
     assert re.search(r"^formation: error: the coordinator \(pid \d+\) was killed by SIGKILL; the outputs so far "
@@ -166,9 +139,7 @@ def test_frozen_agent_with_freeze_policy_completes_and_is_cleaned_up(tmp_path: P
     spec = write_spec(tmp_path, "rectangle_2d", ticks=ticks, run={"on_agent_loss": "freeze"})
     out = tmp_path / "out"
     run_id = new_run_id("sfreeze")
-    with router() as endpoint:
-        watcher = TruthWatcher(endpoint, run_id)
-        run = start_run(spec, out, endpoint, run_id, "--no-record")
+    with watched_run(spec, out, run_id, "--no-record", ports=PORTS) as (run, watcher):
         victim = -1
         try:
             victim = find_child(run.pid, "--id", "4")
@@ -179,8 +150,6 @@ def test_frozen_agent_with_freeze_policy_completes_and_is_cleaned_up(tmp_path: P
             _, err = run.communicate(timeout=120)
         finally:
             kill_quietly(victim, signal.SIGCONT)
-            watcher.close()
-            stop(run)
     assert run.returncode == 0, err
     assert re.search(r"agent 4 lost at tick \d+ \(on_agent_loss = 'freeze'\); frozen in place", err), err
     s = summary(out)

@@ -29,19 +29,13 @@ from tests.distributed_support import (
     summary,
     trajectory,
     wait_gone,
+    watched_run,
     write_spec,
 )
 
 pytestmark = pytest.mark.slow
 
 LONG = 20_000  # ticks: far more than any test waits for (the run is always cut short)
-
-
-def start_run(spec: Path, out: Path, endpoint: str, run_id: str) -> subprocess.Popen[str]:
-    return subprocess.Popen(
-        formation("run", str(spec), "--out", str(out), "--connect", endpoint, "--run-id", run_id, "--no-record",
-                  "--quiet"),
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
 def assert_prefix_of_reference(spec: Path, out: Path, ticks: int) -> None:
@@ -57,19 +51,13 @@ def test_sigkilled_agent_aborts_with_exit_3_naming_agent_and_tick(tmp_path: Path
     spec = write_spec(tmp_path, "rectangle_2d", ticks=LONG)
     out = tmp_path / "out"
     run_id = new_run_id("kill")
-    with router() as endpoint:
-        watcher = TruthWatcher(endpoint, run_id)
-        run = start_run(spec, out, endpoint, run_id)
-        try:
-            victim = find_child(run.pid, "--id", "3")
-            watcher.wait_tick(100)
-            kids = children(run.pid)
-            kill_quietly(victim)
-            killed_at = time.monotonic()
-            _, err = run.communicate(timeout=60)
-        finally:
-            watcher.close()
-            stop(run)
+    with watched_run(spec, out, run_id, "--no-record") as (run, watcher):
+        victim = find_child(run.pid, "--id", "3")
+        watcher.wait_tick(100)
+        kids = children(run.pid)
+        kill_quietly(victim)
+        killed_at = time.monotonic()
+        _, err = run.communicate(timeout=60)
     elapsed = time.monotonic() - killed_at
     assert run.returncode == 3
     lines = err.strip().splitlines()
@@ -90,19 +78,13 @@ def test_sigint_stops_every_child_keeps_outputs_and_exits_130(tmp_path: Path) ->
     spec = write_spec(tmp_path, "rectangle_2d", ticks=LONG)
     out = tmp_path / "out"
     run_id = new_run_id("int")
-    with router() as endpoint:
-        watcher = TruthWatcher(endpoint, run_id)
-        run = start_run(spec, out, endpoint, run_id)
-        try:
-            find_child(run.pid, "--id", "4")
-            watcher.wait_tick(50)
-            kids = children(run.pid)
-            assert len(kids) == 5  # coordinator + 4 agents (the router is the test's)
-            run.send_signal(signal.SIGINT)
-            _, err = run.communicate(timeout=60)
-        finally:
-            watcher.close()
-            stop(run)
+    with watched_run(spec, out, run_id, "--no-record") as (run, watcher):
+        find_child(run.pid, "--id", "4")
+        watcher.wait_tick(50)
+        kids = children(run.pid)
+        assert len(kids) == 5  # coordinator + 4 agents (the router is the test's)
+        run.send_signal(signal.SIGINT)
+        _, err = run.communicate(timeout=60)
     assert run.returncode == 130
     assert re.search(r"^formation: interrupted by SIGINT at tick (\d+); outputs written to ", err, re.M), err
     assert not wait_gone(kids, 5.0)
@@ -169,17 +151,11 @@ def test_freeze_policy_keeps_going_with_the_lost_agent_frozen(tmp_path: Path) ->
     spec = write_spec(tmp_path, "rectangle_2d", ticks=600, run={"on_agent_loss": "freeze"})
     out = tmp_path / "out"
     run_id = new_run_id("freeze")
-    with router() as endpoint:
-        watcher = TruthWatcher(endpoint, run_id)
-        run = start_run(spec, out, endpoint, run_id)
-        try:
-            victim = find_child(run.pid, "--id", "4")
-            watcher.wait_tick(100)
-            kill_quietly(victim)
-            _, err = run.communicate(timeout=120)
-        finally:
-            watcher.close()
-            stop(run)
+    with watched_run(spec, out, run_id, "--no-record") as (run, watcher):
+        victim = find_child(run.pid, "--id", "4")
+        watcher.wait_tick(100)
+        kill_quietly(victim)
+        _, err = run.communicate(timeout=120)
     assert run.returncode == 0, err
     assert re.search(r"agent 4 lost at tick \d+ \(on_agent_loss = 'freeze'\); frozen in place", err), err
     s = summary(out)
@@ -198,9 +174,7 @@ def test_frozen_agent_process_is_detected_through_the_short_lease(tmp_path: Path
     spec = write_spec(tmp_path, "rectangle_2d", ticks=LONG)
     out = tmp_path / "out"
     run_id = new_run_id("stop")
-    with router() as endpoint:
-        watcher = TruthWatcher(endpoint, run_id)
-        run = start_run(spec, out, endpoint, run_id)
+    with watched_run(spec, out, run_id, "--no-record") as (run, watcher):
         victim = -1
         try:
             victim = find_child(run.pid, "--id", "2")
@@ -210,8 +184,6 @@ def test_frozen_agent_process_is_detected_through_the_short_lease(tmp_path: Path
             _, err = run.communicate(timeout=60)
         finally:
             kill_quietly(victim, signal.SIGCONT)
-            watcher.close()
-            stop(run)
     assert run.returncode == 3
     assert re.fullmatch(r"formation: error: agent 2 lost at tick \d+ \(on_agent_loss = 'abort'\)\n", err), err
     detected = (out / "summary.json").stat().st_mtime - stopped_at  # the coordinator wrote it on detection

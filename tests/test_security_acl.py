@@ -14,7 +14,6 @@ import json
 import os
 import random
 import re
-import socket
 import stat
 import threading
 import time
@@ -25,6 +24,7 @@ from typing import Any
 import pytest
 
 from formation.errors import UsageError
+from tests.distributed_support import free_port as shared_free_port
 from transport import security
 from transport.keys import KeySpace
 
@@ -37,15 +37,7 @@ SETTLE_S = 0.4
 
 
 def free_port() -> int:
-    for _ in range(500):
-        port = random.randint(*PORTS)
-        with socket.socket() as s:
-            try:
-                s.bind(("127.0.0.1", port))
-            except OSError:
-                continue
-            return port
-    raise RuntimeError("no free port")
+    return shared_free_port(PORTS)
 
 
 def config(mode: str, entries: dict[str, Any]) -> Any:
