@@ -14,13 +14,12 @@ simulator's (an independent, vectorised implementation) to 1e-9.
 
 from __future__ import annotations
 
-import contextlib
 import math
 import random
 import subprocess
 import time
 from collections import Counter
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -32,13 +31,12 @@ from tests.distributed_support import (
     formation,
     new_run_id,
     reference,
+    router,
     stop,
     summary,
     trajectory,
-    wait_port,
     write_spec,
 )
-from tests.distributed_support import free_port as shared_free_port
 from transport.keys import KeySpace
 from transport.session import client_options, open_session
 
@@ -50,22 +48,6 @@ START_AT = 60  # tick at which the flood starts (history of tick 0 has expired b
 FUTURE = TICKS + 10_000  # a tick no receiver can accept (beyond the run)
 PAST = 0  # far in the past once the run is past tick START_AT
 IDS = (1, 2, 3, 4)
-
-
-def free_port() -> int:
-    return shared_free_port(PORTS)
-
-
-@contextlib.contextmanager
-def router() -> Iterator[str]:
-    port = free_port()
-    endpoint = f"tcp/127.0.0.1:{port}"
-    proc = subprocess.Popen(formation("router", "--listen", endpoint, "--quiet"))
-    try:
-        wait_port(port, proc)
-        yield endpoint
-    finally:
-        stop(proc)
 
 
 class TickWatcher:
@@ -222,7 +204,7 @@ def test_thousands_of_hostile_messages_are_counted_and_change_nothing(tmp_path: 
     puts, expected = plan(rng, keys, 3000)
     queries = [(i, rng.choice(BAD_QUERY_PARAMS)) for i in IDS for _ in range(60)]
     expected.update(f"agent-{i}" for i, _ in queries)
-    with router() as endpoint:
+    with router(PORTS) as endpoint:
         watcher = TickWatcher(endpoint, run_id)
         run = subprocess.Popen(formation("run", str(spec), "--out", str(out), "--connect", endpoint, "--run-id", run_id,
                                          "--no-record", "--quiet"), stderr=subprocess.PIPE, text=True)
