@@ -47,7 +47,7 @@ from formation.spec import Mode
 from transport import codec
 from transport.keys import KeySpace
 from transport.liveliness import ROUTER_OUTAGE_GRACE_S, declare_token, router_reachable, watch_tokens
-from transport.wakeup import SIGNAL_EVENT, StampedReceiver, Waker
+from transport.wakeup import SIGNAL_EVENT, StampedReceiver, Waker, queued
 
 if TYPE_CHECKING:
     import zenoh
@@ -240,11 +240,7 @@ class AgentProcess:
 
     def _events(self) -> None:
         """Handle queued rare events and the timers; raises :class:`_Exit` to leave."""
-        while True:
-            try:
-                item = self.events.get_nowait()
-            except queue.Empty:
-                break
+        for item in queued(self.events):
             kind = item[0]
             if kind == "control":
                 self._on_control(item[1])

@@ -47,7 +47,7 @@ from formation.spec import Mode
 from transport import codec
 from transport.keys import KeySpace
 from transport.liveliness import ROUTER_OUTAGE_GRACE_S, declare_token, router_reachable, watch_tokens
-from transport.wakeup import SIGNAL_EVENT, StampedReceiver, Waker
+from transport.wakeup import SIGNAL_EVENT, StampedReceiver, Waker, queued
 
 if TYPE_CHECKING:
     import zenoh
@@ -199,11 +199,7 @@ class Coordinator:
         """Handle the queued rare events (liveliness changes, reports, signals)."""
         if self.suspects:
             self._check_suspects()
-        while True:
-            try:
-                item = self.events.get_nowait()
-            except queue.Empty:
-                return
+        for item in queued(self.events):
             kind = item[0]
             if kind == "alive":
                 self._on_alive(item[1], item[2], item[3])
@@ -511,11 +507,7 @@ class Coordinator:
             if now >= resend:
                 self.control_pub.put(msg)
                 resend = now + REPORT_RESEND_S
-            while True:
-                try:
-                    item = self.events.get_nowait()
-                except queue.Empty:
-                    break
+            for item in queued(self.events):
                 if item[0] == SIGNAL_EVENT:
                     return  # (another) interrupt: stop waiting, write what we have
                 if item[0] == "alive":

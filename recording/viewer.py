@@ -16,6 +16,7 @@ from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from formation.errors import RunError
 from recording.stream import rerun_executable
@@ -35,7 +36,7 @@ def web_url(web_port: int, grpc_port: int, host: str = LOOPBACK) -> str:
     return f"http://{host}:{web_port}/?url={data}&renderer=webgl"
 
 
-def stop(proc: subprocess.Popen[bytes], timeout: float = 5.0) -> None:
+def stop(proc: subprocess.Popen[Any], timeout: float = 5.0) -> None:
     """Terminate ``proc`` (SIGTERM, then SIGKILL after ``timeout`` s) and reap it."""
     if proc.poll() is None:
         proc.send_signal(signal.SIGTERM)

@@ -26,6 +26,7 @@ from numpy.typing import NDArray
 from formation.model import compile_model
 from formation.reference import Trajectory, simulate
 from formation.spec import load_spec
+from recording.viewer import stop as stop_process
 from tests.conftest import spec_dict
 from tests.tomlwriter import dumps
 
@@ -169,14 +170,8 @@ def router(ports: tuple[int, int] = PORT_RANGE) -> Iterator[str]:
 
 
 def stop(proc: subprocess.Popen[Any], timeout: float = 10.0) -> None:
-    """SIGTERM, then SIGKILL; always reaped."""
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGTERM)
-        try:
-            proc.wait(timeout)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
+    """SIGTERM, then SIGKILL after ``timeout`` s; always reaped."""
+    stop_process(proc, timeout)
 
 
 class TruthWatcher:

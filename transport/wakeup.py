@@ -19,7 +19,7 @@ import queue
 import signal
 import socket
 import threading
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
@@ -27,6 +27,16 @@ if TYPE_CHECKING:
 
 #: Event tag of a received stop signal.
 SIGNAL_EVENT = "signal"
+
+
+def queued(events: queue.SimpleQueue[Any]) -> Iterator[Any]:
+    """The items queued in ``events`` now, taken one at a time (an item not taken yet stays
+    queued if the caller stops early)."""
+    while True:
+        try:
+            yield events.get_nowait()
+        except queue.Empty:
+            return
 
 
 class Waker:
@@ -159,12 +169,7 @@ class StampedReceiver:
 
     def drain(self) -> list[tuple[str, bytes, float]]:
         """Every ``(key, payload, arrival time)`` received since the last call."""
-        out = []
-        while True:
-            try:
-                out.append(self.inbox.get_nowait())
-            except queue.Empty:
-                return out
+        return list(queued(self.inbox))
 
     def join(self, timeout: float = 2.0) -> None:
         self._thread.join(timeout)
