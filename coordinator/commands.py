@@ -86,7 +86,9 @@ def register(sub: Any) -> None:
     p.add_argument("spec", metavar="SPEC", help="formation spec file (.toml)")
     p.add_argument("--out", required=True, metavar="DIR", help="output directory (created if missing)")
     p.add_argument("--connect", metavar="ENDPOINT", help="use this running router instead of starting one")
-    p.add_argument("--port", type=int, metavar="N", help="port of the local router (default: a free one)")
+    p.add_argument("--port", type=int, metavar="N",
+                   help="port of the local router (default: a free one in 28000-32767, below the kernel's "
+                        "ephemeral range)")
     p.add_argument("--mode", choices=("lockstep", "realtime"), help="timing mode (default: the spec's run.mode)")
     p.add_argument("--run-id", metavar="ID", help="namespace of the run's keys (default: a fresh random id)")
     p.add_argument("--no-record", action="store_true", help="do not write recording.rrd")

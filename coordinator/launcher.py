@@ -57,6 +57,33 @@ def free_port(host: str = "127.0.0.1", low: int | None = None, high: int | None 
     raise RunError(f"no free TCP port on {host} in [{low}, {high}]")
 
 
+#: The range a local run's router port is drawn from (``--port`` unset): registered ports, below
+#: Linux's default ephemeral range (32768-60999), which the kernel hands to outgoing connections.
+#: A port from the ephemeral range could be taken by one (a client of this run already retrying,
+#: say) between the check that it is free and the router's bind, which then fails.
+ROUTER_PORTS = (28000, 32767)
+
+
+def ephemeral_ports() -> tuple[int, int] | None:
+    """The kernel's ephemeral port range ``(low, high)``, or None where it cannot be read."""
+    try:
+        low, high = (int(v) for v in Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split())
+    except (OSError, ValueError):
+        return None
+    return low, high
+
+
+def router_port(host: str = "127.0.0.1") -> int:
+    """A free port on ``host`` for a run's own router: from :data:`ROUTER_PORTS` when that range
+    lies outside the ephemeral one (and has a free port), else any the kernel picks."""
+    low, high = ROUTER_PORTS
+    ephemeral = ephemeral_ports()
+    if ephemeral is None or high < ephemeral[0] or low > ephemeral[1]:
+        with contextlib.suppress(RunError):
+            return free_port(host, low, high)
+    return free_port(host)
+
+
 def _set_pdeathsig() -> None:  # runs in the child between fork and exec
     try:
         libc = ctypes.CDLL("libc.so.6", use_errno=True)
@@ -146,7 +173,7 @@ class Launcher:
         The others are started right away (in parallel with the router's start-up): they keep
         trying to connect until it listens.
         """
-        port = self.port if self.port is not None else free_port()
+        port = self.port if self.port is not None else router_port()
         endpoint = f"tls/localhost:{port}" if self.tls is not None else f"tcp/127.0.0.1:{port}"
         extra = ["--security-config", str(self.secrets.router_config)] if self.secrets is not None else []
         self.router = self._start("router", ["router", "--listen", endpoint, "--lease-ms", str(self.lease_ms),

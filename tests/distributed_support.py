@@ -1,5 +1,10 @@
 """Helpers of the distributed tests: real processes on loopback (ports 17400-17999), no mocks.
 
+Every test file keeps to its own port range, and every range lies below the kernel's ephemeral
+range (``/proc/sys/net/ipv4/ip_local_port_range``, 32768-60999 by default): a port in that range
+can be handed to any outgoing connection (a client retrying its router) or port-0 listener
+between the moment a test finds it free and the moment its router binds it.
+
 Expected trajectories come from the reference simulator (:func:`formation.reference.simulate`),
 an independent, vectorised implementation of the same discrete-time semantics.
 """
@@ -14,6 +19,7 @@ import signal
 import socket
 import subprocess
 import sys
+import tempfile
 import time
 import uuid
 from collections.abc import Iterator
@@ -33,10 +39,24 @@ from tests.tomlwriter import dumps
 PORT_RANGE = (17400, 17999)
 
 
+def ephemeral_ports() -> range:
+    """The ports the kernel picks from for outgoing connections and port-0 listeners."""
+    try:
+        low, high = (int(v) for v in Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split())
+    except (OSError, ValueError):
+        low, high = 32768, 60999  # Linux's default
+    return range(low, high + 1)
+
+
 def free_port(ports: tuple[int, int] = PORT_RANGE) -> int:
-    """A free loopback TCP port in ``ports`` (each test file keeps to its own range)."""
+    """A free loopback TCP port in ``ports``, never one of :func:`ephemeral_ports`."""
+    ephemeral = ephemeral_ports()
+    candidates = [p for p in range(ports[0], ports[1] + 1) if p not in ephemeral]
+    if not candidates:
+        raise RuntimeError(f"ports {ports[0]}-{ports[1]} all lie in the kernel's ephemeral range "
+                           f"{ephemeral.start}-{ephemeral.stop - 1}")
     for _ in range(500):
-        port = random.randint(*ports)
+        port = random.choice(candidates)
         with socket.socket() as s:
             try:
                 s.bind(("127.0.0.1", port))
@@ -144,10 +164,11 @@ def find_child(parent: int, *needle: str, timeout: float = 30.0) -> int:
 
 
 def wait_port(port: int, proc: subprocess.Popen[Any], timeout: float = 20.0) -> None:
+    """Until something accepts connections on loopback ``port`` (``proc`` must stay alive)."""
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         if proc.poll() is not None:
-            raise RuntimeError(f"router exited with {proc.returncode}")
+            raise RuntimeError(f"process exited with {proc.returncode}")
         with socket.socket() as s:
             s.settimeout(0.2)
             if s.connect_ex(("127.0.0.1", port)) == 0:
@@ -156,14 +177,41 @@ def wait_port(port: int, proc: subprocess.Popen[Any], timeout: float = 20.0) -> 
     raise TimeoutError(f"port {port} not open")
 
 
+ROUTER_READY = b"formation router: listening on "
+
+
+def start_router(endpoint: str, timeout: float = 20.0) -> subprocess.Popen[bytes]:
+    """A ``formation router`` on ``endpoint``, returned once *it* listens there.
+
+    Its own "listening" line is the proof (a port that merely accepts connections might be
+    someone else's); a router that exits first raises with its last line of stderr.
+    """
+    with tempfile.TemporaryFile() as log:  # the child keeps its own descriptor
+        proc = subprocess.Popen(formation("router", "--listen", endpoint), stderr=log)
+        deadline = time.monotonic() + timeout
+        try:
+            while True:
+                log.seek(0)
+                said = log.read()
+                if ROUTER_READY in said:
+                    return proc
+                if proc.poll() is not None:
+                    last = said.decode(errors="replace").strip().splitlines()[-1:] or ["(nothing)"]
+                    raise RuntimeError(f"router on {endpoint} exited with {proc.returncode}: {last[0]}")
+                if time.monotonic() > deadline:
+                    raise TimeoutError(f"router on {endpoint} not listening after {timeout:g} s")
+                time.sleep(0.02)
+        except BaseException:
+            stop(proc)
+            raise
+
+
 @contextlib.contextmanager
 def router(ports: tuple[int, int] = PORT_RANGE) -> Iterator[str]:
     """A ``formation router`` process on a free loopback port in ``ports``; yields its endpoint."""
-    port = free_port(ports)
-    endpoint = f"tcp/127.0.0.1:{port}"
-    proc = subprocess.Popen(formation("router", "--listen", endpoint, "--quiet"))
+    endpoint = f"tcp/127.0.0.1:{free_port(ports)}"
+    proc = start_router(endpoint)
     try:
-        wait_port(port, proc)
         yield endpoint
     finally:
         stop(proc)

@@ -47,8 +47,8 @@ ROOT = Path(__file__).resolve().parents[1]
 FORMATION = Path(sys.executable).with_name("formation")
 SPEC = ROOT / "specs" / "rectangle_2d.toml"
 #: Loopback ports reserved for this file's tests (the secure profile's tests have their own).
-PORTS = range(37400, 37500)
-SECURE_PORTS = range(58400, 58500)
+PORTS = range(23400, 23500)
+SECURE_PORTS = range(23500, 23600)
 #: Docker's default stop grace period (s) before SIGKILL.
 STOP_GRACE_S = 10.0
 #: Summary fields that legitimately differ between two runs of the same lockstep spec.

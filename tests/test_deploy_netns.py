@@ -43,7 +43,7 @@ ROUTER_IP = "10.231.0.1"
 HOSTS = {NS_A: ("10.231.0.11", f"{PREFIX}-va", f"{PREFIX}-a0", (1, 2)),
          NS_B: ("10.231.0.12", f"{PREFIX}-vb", f"{PREFIX}-b0", (3, 4))}
 #: Router port inside the namespaces (they have their own port space; still in this file's range).
-PORT = 37947
+PORT = 23947
 ENDPOINT = f"tcp/{ROUTER_IP}:{PORT}"
 
 

@@ -9,14 +9,13 @@
 * the router SIGKILLed and restarted on the same port during a real-time run: every process
   reconnects and the run carries on to the end.
 
-Ports 57400-57999 (this file's range). Expected trajectories come from the reference simulator.
+Ports 22400-22999 (this file's range). Expected trajectories come from the reference simulator.
 """
 
 from __future__ import annotations
 
 import re
 import signal
-import subprocess
 import time
 from pathlib import Path
 
@@ -29,16 +28,15 @@ from tests.distributed_support import (
     alive,
     children,
     find_child,
-    formation,
     kill_quietly,
     new_run_id,
     reference,
+    start_router,
     start_run,
     stop,
     summary,
     trajectory,
     wait_gone,
-    wait_port,
     watched_run,
     write_spec,
 )
@@ -46,18 +44,12 @@ from tests.distributed_support import free_port as shared_free_port
 
 pytestmark = pytest.mark.slow
 
-PORTS = (57400, 57999)
+PORTS = (22400, 22999)
 LONG = 20_000  # ticks: the run is always cut short
 
 
 def free_port() -> int:
     return shared_free_port(PORTS)
-
-
-def start_router(endpoint: str) -> subprocess.Popen[bytes]:
-    proc = subprocess.Popen(formation("router", "--listen", endpoint, "--quiet"))
-    wait_port(int(endpoint.rsplit(":", 1)[1]), proc)
-    return proc
 
 
 def descendants(pid: int) -> list[int]:

@@ -19,6 +19,7 @@ from tests.distributed_support import (
     TruthWatcher,
     alive,
     children,
+    ephemeral_ports,
     find_child,
     formation,
     kill_quietly,
@@ -95,19 +96,19 @@ def test_sigint_stops_every_child_keeps_outputs_and_exits_130(tmp_path: Path) ->
 
 
 def test_run_started_router_is_stopped_too(tmp_path: Path) -> None:
-    """Without --connect the launcher's own router is a child: it must go as well."""
+    """Without --connect the launcher's own router is a child: it must go as well. Without --port
+    its port lies outside the kernel's ephemeral range (which outgoing connections draw from)."""
     spec = write_spec(tmp_path, "rectangle_2d", ticks=LONG)
     out = tmp_path / "out"
-    from tests.distributed_support import free_port
-
-    port = free_port()
-    run = subprocess.Popen(formation("run", str(spec), "--out", str(out), "--port", str(port), "--no-record",
+    run = subprocess.Popen(formation("run", str(spec), "--out", str(out), "--no-record",
                                      "--quiet", "--run-id", new_run_id("own")),
                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         router_pid = find_child(run.pid, "router")
         find_child(run.pid, "--id", "4")
         kids = children(run.pid)
+        args = Path(f"/proc/{router_pid}/cmdline").read_bytes().decode().split("\0")
+        port = int(args[args.index("--listen") + 1].rsplit(":", 1)[1])
         time.sleep(0.5)
         run.send_signal(signal.SIGINT)
         run.communicate(timeout=60)
@@ -116,6 +117,7 @@ def test_run_started_router_is_stopped_too(tmp_path: Path) -> None:
     assert run.returncode == 130
     assert router_pid in kids
     assert not wait_gone(kids, 5.0)
+    assert port not in ephemeral_ports()
 
 
 def test_dead_coordinator_makes_agents_exit_within_seconds(tmp_path: Path) -> None:

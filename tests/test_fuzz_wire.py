@@ -42,7 +42,7 @@ from transport.session import client_options, open_session
 
 pytestmark = pytest.mark.slow
 
-PORTS = (57400, 57999)  # this file's loopback range
+PORTS = (22400, 22999)  # this file's loopback range
 TICKS = 1200
 START_AT = 60  # tick at which the flood starts (history of tick 0 has expired by then)
 FUTURE = TICKS + 10_000  # a tick no receiver can accept (beyond the run)

@@ -30,7 +30,7 @@ from transport.keys import KeySpace
 
 zenoh = pytest.importorskip("zenoh")
 
-PORTS = (57400, 57999)
+PORTS = (22400, 22999)
 #: The rectangle's neighbour sets (edges 1-2, 1-3, 1-4, 2-3, 3-4).
 NEIGHBOURS = {1: (2, 3, 4), 2: (1, 3), 3: (1, 2, 4), 4: (1, 3)}
 SETTLE_S = 0.4

@@ -41,7 +41,7 @@ from transport.keys import KeySpace
 
 pytestmark = pytest.mark.slow
 
-PORTS = (57400, 57999)
+PORTS = (22400, 22999)
 TICKS = 900
 
 
@@ -100,7 +100,7 @@ def test_rogue_client_is_refused_everything(tmp_path: Path) -> None:
 def test_secure_needs_the_runs_own_router(tmp_path: Path) -> None:
     spec = write_spec(tmp_path, "rectangle_2d", ticks=10)
     done = subprocess.run(formation("run", str(spec), "--out", str(tmp_path / "o"), "--secure", "--connect",
-                                    "tcp/127.0.0.1:57999"), capture_output=True, text=True, timeout=60)
+                                    "tcp/127.0.0.1:22999"), capture_output=True, text=True, timeout=60)
     assert done.returncode == 2
     assert done.stderr == ("formation: error: --secure: the run's credentials are made for its own router; "
                            "drop --connect\n")

@@ -62,7 +62,7 @@ def mentioning(text: str) -> list[int]:
     (["--seeds", "0"], "--seeds: expected an integer >= 1, got 0"),
     (["--jobs", "0"], "--jobs: expected an integer >= 1, got 0"),
     (["--duration", "10", "--dt", "0.01,20"], "--dt: dt = 20 s is longer than the run (10 s)"),
-    (["--port-base", "47400"], "--port-base: only for --backend zenoh"),
+    (["--port-base", "21400"], "--port-base: only for --backend zenoh"),
     (["--misalign-pattern", "zigzag"], "--misalign-pattern: expected one of alternating, uniform, got 'zigzag'"),
 ])
 def test_bad_input_is_one_line_exit_2_and_writes_nothing(tmp_path: Path, capsys: pytest.CaptureFixture[str],
@@ -178,7 +178,7 @@ def _zenoh_ok() -> bool:
 def test_zenoh_backend_gives_the_reference_rows(tmp_path: Path) -> None:
     out = tmp_path / "z"
     grid = ["--noise", "0,0.01", "--delay", "0,2", "--duration", "0.5", "--out", str(out)]
-    z = sweep(*grid, "--backend", "zenoh", "--jobs", "2", "--port-base", "47420", "--no-report", timeout=240)
+    z = sweep(*grid, "--backend", "zenoh", "--jobs", "2", "--port-base", "21420", "--no-report", timeout=240)
     assert z.returncode == 0, z.stderr
     r = sweep(*grid)
     assert r.returncode == 0, r.stderr
@@ -205,7 +205,7 @@ def test_ctrl_c_stops_zenoh_runs_and_every_process(tmp_path: Path) -> None:
     out = tmp_path / "zi"
     proc = subprocess.Popen(
         [sys.executable, "-m", "formation", "sweep", RECTANGLE, "--backend", "zenoh", "--jobs", "2", "--seeds", "2",
-         "--port-base", "47430", "--out", str(out), "--no-report"],
+         "--port-base", "21430", "--out", str(out), "--no-report"],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV, cwd=ROOT, start_new_session=True)
     try:
         deadline = time.monotonic() + 60
