@@ -40,24 +40,31 @@ def _token_holder(endpoint: str, key: str) -> subprocess.Popen[str]:
 
 @pytest.mark.parametrize(("signum", "within_s"), [(signal.SIGKILL, 1.0), (signal.SIGSTOP, 2.5)])
 def test_liveliness_notices_a_killed_or_frozen_process(signum: int, within_s: float) -> None:
-    """SIGKILL: the link closes, seen at once; SIGSTOP: the 1 s lease expires (Zenoh's default is 10 s)."""
+    """SIGKILL: the link closes, seen at once; SIGSTOP: the 1 s lease expires (Zenoh's default is 10 s).
+
+    A token's arrival may be reported more than once (the subscriber's history and the live
+    declaration can both deliver it); what counts is the first report that it is gone.
+    """
     key = f"formation/{new_run_id('live')}/alive/agent/1"
+    seen: list[tuple[str, bool, float]] = []
     with router() as endpoint, open_session(client_options([endpoint], None)) as s:
         changes: queue.SimpleQueue[tuple[str, bool, float]] = queue.SimpleQueue()
         watch_tokens(s, key, lambda k, alive: changes.put((k, alive, time.monotonic())))
         holder = _token_holder(endpoint, key)
         try:
-            assert changes.get(timeout=10)[:2] == (key, True)
+            seen.append(changes.get(timeout=10))
             sent = time.monotonic()
             holder.send_signal(signum)
-            gone_key, alive, at = changes.get(timeout=15)
+            while seen[-1][1]:
+                seen.append(changes.get(timeout=15))
         finally:
             holder.kill()
             holder.wait()
             if holder.stdout:
                 holder.stdout.close()
-    assert (gone_key, alive) == (key, False)
-    assert at - sent < within_s
+    events = [(k == key, alive, round(at - sent, 3)) for k, alive, at in seen]
+    assert all(same_key for same_key, _, _ in events), events
+    assert events[-1][2] < within_s, events
 
 
 def test_waker_heartbeat_and_wake_end_a_blocked_recv() -> None:
