@@ -46,7 +46,8 @@ def register(sub: Any) -> None:
     p = sub.add_parser(
         "secrets", help="write fresh credentials and the router's access-control policy for one run of a spec",
         description="Write the secrets of one run of SPEC (run id ID) to DIR, replacing any previous set there as "
-                    "a whole (written next to it, then renamed into place): a fresh random password per process, "
+                    "a whole (written next to it, then renamed into place; the hidden leftovers of a replacement that "
+                    "was killed halfway are removed): a fresh random password per process, "
                     "the router's user/password dictionary and its access-control policy, in which each agent may "
                     "publish only on its own keys and query only its neighbours, and only the coordinator may "
                     "publish the truth feed and receive commands. One subdirectory per process, so that each "

@@ -151,6 +151,24 @@ def test_replacing_secrets_is_all_or_nothing(tmp_path: Path, monkeypatch: pytest
     assert second.dictionary.read_text() != before["s/router/users.txt"].decode()
 
 
+def test_replacing_secrets_removes_what_a_killed_replacement_left(tmp_path: Path) -> None:
+    keys = KeySpace("run1")
+    target = tmp_path / "s"
+    security.replace_run_security(target, keys, NEIGHBOURS)
+    # SIGKILL between the two renames: the previous set retired, the new one still staged
+    target.rename(tmp_path / ".s.old-0123abcd")
+    staged = security.write_run_security(tmp_path / ".s.new-0123abcd", keys, NEIGHBOURS).dictionary.read_text()
+    (tmp_path / "keep").mkdir()
+    lookalikes = [tmp_path / ".s.new-notours", tmp_path / ".t.old-0123abcd", tmp_path / "keep" / ".s.old-89abcdef"]
+    for path in lookalikes:
+        path.mkdir()
+        (path / "notes.txt").write_text("keep me")
+    written = security.replace_run_security(target, keys, NEIGHBOURS)
+    assert sorted(p.name for p in tmp_path.iterdir()) == [".s.new-notours", ".t.old-0123abcd", "keep", "s"]
+    assert all((path / "notes.txt").read_text() == "keep me" for path in lookalikes)
+    assert written.dictionary.read_text() != staged
+
+
 def test_replacing_secrets_refuses_a_directory_it_did_not_write(tmp_path: Path) -> None:
     keys = KeySpace("run1")
     (tmp_path / "docker-made" / "router").mkdir(parents=True)  # empty bind-mount sources: replaced

@@ -45,6 +45,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import secrets
 import shutil
 from collections.abc import Mapping, Sequence
@@ -378,6 +379,15 @@ def _replaceable(directory: Path) -> bool:
                for root, dirs, files in os.walk(directory))
 
 
+def _remove_leftovers(directory: Path) -> None:
+    """Remove the temporary siblings (``.NAME.new-XXXXXXXX``, ``.NAME.old-XXXXXXXX``) that a
+    replacement of ``directory`` killed between its steps left behind (they hold secrets)."""
+    pattern = re.compile(rf"\.{re.escape(directory.name)}\.(new|old)-[0-9a-f]{{8}}")
+    for sibling in directory.parent.iterdir():
+        if pattern.fullmatch(sibling.name) and sibling.is_dir() and not sibling.is_symlink():
+            shutil.rmtree(sibling, ignore_errors=True)
+
+
 def replace_run_security(directory: Path, keys: KeySpace, neighbours: Mapping[int, Sequence[int]],
                          tls: TlsFiles | None = None, flag: str = "--out") -> RunSecurity:
     """:func:`write_run_security` into ``directory``, replacing a previous set there as a whole.
@@ -386,6 +396,8 @@ def replace_run_security(directory: Path, keys: KeySpace, neighbours: Mapping[in
     so ``directory`` never holds a half-written set (a failure leaves the previous one as it
     was). The parent must exist; an existing ``directory`` must be a set written here (or
     contain only empty directories): anything else is refused with a one-line UsageError.
+    Temporary siblings left by an earlier replacement that was killed halfway are removed first
+    (so one writer at a time per directory).
     """
     parent = directory.parent
     if not parent.is_dir():
@@ -395,6 +407,7 @@ def replace_run_security(directory: Path, keys: KeySpace, neighbours: Mapping[in
     if directory.exists() and not _replaceable(directory):
         raise UsageError(f"{flag}: {directory} holds files that formation secrets did not write; refusing to "
                          f"replace it")
+    _remove_leftovers(directory)
     token = secrets.token_hex(4)
     staging = parent / f".{directory.name}.new-{token}"
     retired = parent / f".{directory.name}.old-{token}"
