@@ -19,6 +19,7 @@ from tests.distributed_support import (
     TruthWatcher,
     alive,
     children,
+    cmdline,
     ephemeral_ports,
     find_child,
     formation,
@@ -107,7 +108,7 @@ def test_run_started_router_is_stopped_too(tmp_path: Path) -> None:
         router_pid = find_child(run.pid, "router")
         find_child(run.pid, "--id", "4")
         kids = children(run.pid)
-        args = Path(f"/proc/{router_pid}/cmdline").read_bytes().decode().split("\0")
+        args = cmdline(router_pid)
         port = int(args[args.index("--listen") + 1].rsplit(":", 1)[1])
         time.sleep(0.5)
         run.send_signal(signal.SIGINT)
@@ -118,6 +119,21 @@ def test_run_started_router_is_stopped_too(tmp_path: Path) -> None:
     assert router_pid in kids
     assert not wait_gone(kids, 5.0)
     assert port not in ephemeral_ports()
+
+
+def test_busy_port_for_the_own_router_is_a_one_line_error_and_leaves_no_process(tmp_path: Path) -> None:
+    spec = write_spec(tmp_path, "rectangle_2d", ticks=LONG)
+    run_id = new_run_id("busy")
+    with router() as endpoint:  # another router holds the port
+        port = endpoint.rsplit(":", 1)[1]
+        done = subprocess.run(formation("run", str(spec), "--out", str(tmp_path / "out"), "--port", port,
+                                        "--no-record", "--quiet", "--run-id", run_id),
+                              capture_output=True, text=True, timeout=60, check=False)
+        left = [int(e.name) for e in Path("/proc").iterdir() if e.name.isdigit() and run_id in cmdline(int(e.name))]
+    assert done.returncode == 4
+    assert re.fullmatch(rf"formation: error: the local router exited: cannot open a Zenoh router session on "
+                        rf"tcp/127\.0\.0\.1:{port}: .*Address already in use.*\n", done.stderr), done.stderr
+    assert not wait_gone(left, 5.0)
 
 
 def test_dead_coordinator_makes_agents_exit_within_seconds(tmp_path: Path) -> None:
