@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import signal
 import tomllib
 from collections.abc import Callable
 from pathlib import Path
@@ -15,6 +16,12 @@ from tests.tomlwriter import dumps
 
 ROOT = Path(__file__).resolve().parent.parent
 SPECS = ROOT / "specs"
+
+# A shell without job control starts a background command (`pytest &`, some CI runners) with
+# SIGINT ignored, and children inherit that: Ctrl-C tests would then see processes that cannot be
+# interrupted. A handler (unlike SIG_IGN) is reset to the default in every child at exec.
+if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+    signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
 def spec_dict(name: str) -> dict[str, Any]:
