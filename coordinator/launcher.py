@@ -18,7 +18,6 @@ Process handling:
 from __future__ import annotations
 
 import contextlib
-import ctypes
 import shutil
 import signal
 import socket
@@ -31,6 +30,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from formation.children import die_with_parent
 from formation.errors import RunError, UsageError
 from formation.outputs import read_summary
 
@@ -82,14 +82,6 @@ def router_port(host: str = "127.0.0.1") -> int:
         with contextlib.suppress(RunError):
             return free_port(host, low, high)
     return free_port(host)
-
-
-def _set_pdeathsig() -> None:  # runs in the child between fork and exec
-    try:
-        libc = ctypes.CDLL("libc.so.6", use_errno=True)
-        libc.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
-    except OSError:
-        pass
 
 
 def formation_command(*args: str) -> list[str]:
@@ -156,7 +148,7 @@ class Launcher:
 
     def _start(self, role: str, args: list[str], stderr: int | None = None) -> Child:
         proc = subprocess.Popen(formation_command(*args), stdin=subprocess.DEVNULL, stderr=stderr, process_group=0,
-                                preexec_fn=_set_pdeathsig)
+                                preexec_fn=die_with_parent)
         child = Child(role, proc)
         self.children.append(child)
         return child

@@ -26,6 +26,7 @@ from experiments.measure import DIVERGED, Measured, blown_up, measure
 from experiments.predict import Predicted
 from experiments.results import RunKey, format_cell
 from experiments.spec_toml import dump_spec
+from formation.children import die_with_parent
 from formation.errors import RunError
 from formation.model import FormationModel, compile_model
 from formation.outputs import TRAJECTORY
@@ -147,7 +148,7 @@ def start_zenoh(task: RunTask, work_dir: Path, port: int | None, timeout_s: floa
     spec_path.write_text(dump_spec(task.spec))
     with open(directory / "stderr.txt", "wb") as err, open(directory / "stdout.txt", "wb") as out:
         proc = subprocess.Popen(zenoh_command(spec_path, directory / "out", port), stdin=subprocess.DEVNULL,
-                                stdout=out, stderr=err, start_new_session=True)
+                                stdout=out, stderr=err, start_new_session=True, preexec_fn=die_with_parent)
     now = time.monotonic()
     return ZenohRun(task, directory, proc, now, now + timeout_s, port)
 

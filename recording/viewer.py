@@ -1,7 +1,10 @@
 """Starting Rerun viewers on a recording: the native viewer, or the web viewer served on loopback.
 
 Both run the ``rerun`` CLI that ships with rerun-sdk as a child process; the child is always
-stopped (SIGTERM, then SIGKILL) when the caller leaves the ``with`` block, however it leaves.
+stopped (SIGTERM, then SIGKILL) when the caller leaves the ``with`` block, however it leaves,
+and gets SIGTERM from the kernel if the caller is killed outright
+(:func:`formation.children.die_with_parent`). The live viewer of ``--spawn`` is the exception:
+it is the user's window and stays open.
 """
 
 from __future__ import annotations
@@ -18,6 +21,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from formation.children import die_with_parent
 from formation.errors import RunError
 from recording.stream import rerun_executable
 
@@ -80,7 +84,8 @@ def serve_web(rrd: Path, web_port: int = DEFAULT_WEB_PORT, grpc_port: int = DEFA
     cmd = [str(rerun_executable()), "--serve-web", str(rrd), "--web-viewer-port", str(web_port),
            "--port", str(grpc_port), "--bind", LOOPBACK]
     with tempfile.TemporaryFile() as log:  # not a pipe: nobody drains it while the viewer runs
-        proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=log)
+        proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=log,
+                                preexec_fn=die_with_parent)
         try:
             deadline = time.monotonic() + ready_timeout
             while not (_port_open(LOOPBACK, web_port) and _port_open(LOOPBACK, grpc_port)):
@@ -98,7 +103,7 @@ def serve_web(rrd: Path, web_port: int = DEFAULT_WEB_PORT, grpc_port: int = DEFA
 def run_native(rrd: Path, extra: Sequence[str] = ()) -> int:
     """Open ``rrd`` in the native viewer and wait until it is closed; returns its exit code."""
     cmd = [str(rerun_executable()), str(rrd), *extra]
-    proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stderr=subprocess.PIPE, preexec_fn=die_with_parent)
     try:
         _, err = proc.communicate()
     finally:

@@ -2,9 +2,7 @@
 
 from __future__ import annotations
 
-import shutil
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -13,7 +11,10 @@ from pathlib import Path
 import pytest
 import rerun as rr
 
+from recording.stream import rerun_executable
 from tests.conftest import ROOT, spec_dict
+from tests.distributed_support import wait_port
+from tests.recording_support import free_port
 from tests.tomlwriter import dumps
 
 pytestmark = [
@@ -23,15 +24,8 @@ pytestmark = [
 ]
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 def test_run_streams_to_a_running_viewer(tmp_path: Path) -> None:
-    rerun = shutil.which("rerun", path=str(Path(sys.executable).parent))
-    assert rerun is not None
+    rerun = str(rerun_executable())  # the binary itself: the bin/rerun wrapper would run it as a grandchild
     doc = spec_dict("rectangle_2d")
     doc["run"] = {"dt": 0.01, "duration": 2.0, "seed": 0}
     spec = tmp_path / "short.toml"
@@ -41,12 +35,7 @@ def test_run_streams_to_a_running_viewer(tmp_path: Path) -> None:
     server = subprocess.Popen([rerun, "--serve-grpc", "--port", str(port), "--save", str(live)],
                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
-        deadline = time.monotonic() + 30
-        while time.monotonic() < deadline:  # wait until the server accepts connections
-            with socket.socket() as s:
-                if s.connect_ex(("127.0.0.1", port)) == 0:
-                    break
-            time.sleep(0.1)
+        wait_port(port, server, timeout=30)
         run = subprocess.run(
             [sys.executable, "-m", "formation", "run", str(spec), "--out", str(tmp_path / "out"), "--quiet",
              "--viewer", f"rerun+http://127.0.0.1:{port}/proxy"],

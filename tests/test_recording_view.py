@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import signal
 import socket
 import subprocess
@@ -75,9 +76,32 @@ def test_view_web_serves_and_stops_cleanly(run_dir: Path, sig: signal.Signals) -
             proc.wait()
 
 
-def test_native_viewer_without_a_display_fails_in_one_line(run_dir: Path) -> None:
-    import os
+def test_view_web_killed_outright_takes_its_viewer_server_along(run_dir: Path) -> None:
+    web, grpc = free_port(), free_port()
+    proc = subprocess.Popen(formation("view", str(run_dir), "--web", "--web-port", str(web), "--grpc-port", str(grpc)),
+                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    kids: set[int] = set()
+    try:
+        assert proc.stdout is not None
+        assert proc.stdout.readline().strip() == web_url(web, grpc)  # serving
+        kids = children_of(proc.pid)
+        assert kids, "the viewer server runs as a child"
+        proc.kill()  # no chance to clean up: the kernel's parent-death signal must do it
+        proc.wait()
+        deadline = time.monotonic() + 5
+        while any(alive(k) for k in kids) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert not any(alive(k) for k in kids)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        for k in kids:
+            if alive(k):
+                os.kill(k, signal.SIGKILL)
 
+
+def test_native_viewer_without_a_display_fails_in_one_line(run_dir: Path) -> None:
     env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY", "WAYLAND_SOCKET")}
     done = subprocess.run(formation("view", str(run_dir)), cwd=ROOT, env=env, capture_output=True, text=True,
                           timeout=60, check=False)

@@ -201,7 +201,9 @@ def test_zenoh_backend_gives_the_reference_rows(tmp_path: Path) -> None:
 
 @pytest.mark.slow
 @pytest.mark.skipif(not _zenoh_ok(), reason="`formation run` (coordinator.commands) is not installed")
-def test_ctrl_c_stops_zenoh_runs_and_every_process(tmp_path: Path) -> None:
+@pytest.mark.parametrize(("sig", "code"), [(signal.SIGINT, 130), (signal.SIGKILL, -signal.SIGKILL)])
+def test_ctrl_c_stops_zenoh_runs_and_every_process(tmp_path: Path, sig: signal.Signals, code: int) -> None:
+    """Ctrl-C is forwarded to the runs; a sweep killed outright takes them along all the same."""
     out = tmp_path / "zi"
     proc = subprocess.Popen(
         [sys.executable, "-m", "formation", "sweep", RECTANGLE, "--backend", "zenoh", "--jobs", "2", "--seeds", "2",
@@ -212,13 +214,13 @@ def test_ctrl_c_stops_zenoh_runs_and_every_process(tmp_path: Path) -> None:
         while time.monotonic() < deadline and len(mentioning(str(out))) < 4:  # the runs and their agents are up
             time.sleep(0.2)
         assert len(mentioning(str(out))) >= 4
-        proc.send_signal(signal.SIGINT)
+        proc.send_signal(sig)
         _, err = proc.communicate(timeout=60)
     finally:
         if proc.poll() is None:
             proc.kill()
             proc.wait()
-    assert proc.returncode == 130, err
+    assert proc.returncode == code, err
     deadline = time.monotonic() + 10
     while mentioning(str(out)) and time.monotonic() < deadline:
         time.sleep(0.2)
