@@ -7,7 +7,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from formation.errors import FormationError, UsageError
+from formation.errors import FormationError, RunError, UsageError
 from transport.keys import DEFAULT_RUN_ID, check_run_id
 from transport.session import DEFAULT_CONNECT_TIMEOUT_S, DEFAULT_LEASE_MS, DEFAULT_ROUTER_LISTEN, SessionOptions
 
@@ -203,7 +203,7 @@ def _run_tls(args: argparse.Namespace) -> Any:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from coordinator.launcher import Launcher, check_port, merge_parts, new_run_id, spawn_live_viewer
+    from coordinator.launcher import Launcher, check_port, listening, merge_parts, new_run_id, spawn_live_viewer
     from formation.commands import load_and_analyse
     from formation.outputs import prepare_out_dir
     from transport.security import run_neighbours
@@ -217,6 +217,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     _positive(args.wait_agents, "--wait-agents")
     tls = _run_tls(args)
     spec, _analysis = load_and_analyse(args.spec)  # every spec error before any process starts
+    if args.port is not None and not args.connect and listening("127.0.0.1", args.port):
+        raise RunError(f"--port: port {args.port} on 127.0.0.1 is already in use")
     out = prepare_out_dir(args.out)
     record = not args.no_record
     if args.spawn and not record:

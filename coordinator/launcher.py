@@ -57,6 +57,21 @@ def free_port(host: str = "127.0.0.1", low: int | None = None, high: int | None 
     raise RunError(f"no free TCP port on {host} in [{low}, {high}]")
 
 
+def listening(host: str, port: int) -> bool:
+    """Whether something holds ``port`` on ``host`` so that a router could not listen there.
+
+    Binds with ``SO_REUSEADDR``, as the router does: connections of an earlier run still in
+    TIME_WAIT on the port do not count.
+    """
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            s.bind((host, port))
+        except OSError:
+            return True
+    return False
+
+
 #: The range a local run's router port is drawn from (``--port`` unset): registered ports, below
 #: Linux's default ephemeral range (32768-60999), which the kernel hands to outgoing connections.
 #: A port from the ephemeral range could be taken by one (a client of this run already retrying,

@@ -121,19 +121,23 @@ def test_run_started_router_is_stopped_too(tmp_path: Path) -> None:
     assert port not in ephemeral_ports()
 
 
-def test_busy_port_for_the_own_router_is_a_one_line_error_and_leaves_no_process(tmp_path: Path) -> None:
+def test_taken_port_for_the_own_router_is_a_one_line_error_before_any_process(tmp_path: Path) -> None:
     spec = write_spec(tmp_path, "rectangle_2d", ticks=LONG)
     run_id = new_run_id("busy")
     with router() as endpoint:  # another router holds the port
         port = endpoint.rsplit(":", 1)[1]
-        done = subprocess.run(formation("run", str(spec), "--out", str(tmp_path / "out"), "--port", port,
-                                        "--no-record", "--quiet", "--run-id", run_id),
-                              capture_output=True, text=True, timeout=60, check=False)
-        left = [int(e.name) for e in Path("/proc").iterdir() if e.name.isdigit() and run_id in cmdline(int(e.name))]
-    assert done.returncode == 4
-    assert re.fullmatch(rf"formation: error: the local router exited: cannot open a Zenoh router session on "
-                        rf"tcp/127\.0\.0\.1:{port}: .*Address already in use.*\n", done.stderr), done.stderr
-    assert not wait_gone(left, 5.0)
+        run = subprocess.Popen(formation("run", str(spec), "--out", str(tmp_path / "out"), "--port", port,
+                                         "--no-record", "--quiet", "--run-id", run_id),
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        started: set[int] = set()
+        while run.poll() is None:
+            started |= set(children(run.pid))
+            time.sleep(0.005)
+        _, err = run.communicate(timeout=60)
+    assert run.returncode == 4
+    assert err == f"formation: error: --port: port {port} on 127.0.0.1 is already in use\n"
+    assert started == set()  # no child, not even the router
+    assert not (tmp_path / "out").exists()
 
 
 def test_dead_coordinator_makes_agents_exit_within_seconds(tmp_path: Path) -> None:
