@@ -6,7 +6,6 @@ import os
 import signal
 import socket
 import subprocess
-import time
 import urllib.request
 from collections.abc import Callable
 from pathlib import Path
@@ -15,6 +14,7 @@ import pytest
 
 from formation.cli import main
 from recording.viewer import web_url
+from tests.distributed_support import wait_gone
 from tests.recording_support import ROOT, alive, children_of, formation, free_port
 
 
@@ -64,10 +64,7 @@ def test_view_web_serves_and_stops_cleanly(run_dir: Path, sig: signal.Signals) -
         _, err = proc.communicate(timeout=20)
         assert proc.returncode == 130
         assert err.splitlines()[-1] == "formation: interrupted"
-        deadline = time.monotonic() + 5
-        while any(alive(k) for k in kids) and time.monotonic() < deadline:
-            time.sleep(0.05)
-        assert not any(alive(k) for k in kids)
+        assert not wait_gone(list(kids), 5.0)
         with socket.socket() as s:
             assert s.connect_ex(("127.0.0.1", web)) != 0
     finally:
@@ -88,10 +85,7 @@ def test_view_web_killed_outright_takes_its_viewer_server_along(run_dir: Path) -
         assert kids, "the viewer server runs as a child"
         proc.kill()  # no chance to clean up: the kernel's parent-death signal must do it
         proc.wait()
-        deadline = time.monotonic() + 5
-        while any(alive(k) for k in kids) and time.monotonic() < deadline:
-            time.sleep(0.05)
-        assert not any(alive(k) for k in kids)
+        assert not wait_gone(list(kids), 5.0)
     finally:
         if proc.poll() is None:
             proc.kill()
