@@ -50,20 +50,31 @@ def ephemeral_ports() -> range:
 
 def free_port(ports: tuple[int, int] = PORT_RANGE) -> int:
     """A free loopback TCP port in ``ports``, never one of :func:`ephemeral_ports`."""
+    return free_ports(1, ports)[0]
+
+
+def free_ports(count: int, ports: tuple[int, int] = PORT_RANGE) -> list[int]:
+    """``count`` distinct free loopback TCP ports in ``ports`` (two calls of :func:`free_port` may
+    draw the same one: a viewer's web and gRPC ports once did, 1 in 600, and it refused to start)."""
     ephemeral = ephemeral_ports()
     candidates = [p for p in range(ports[0], ports[1] + 1) if p not in ephemeral]
     if not candidates:
         raise RuntimeError(f"ports {ports[0]}-{ports[1]} all lie in the kernel's ephemeral range "
                            f"{ephemeral.start}-{ephemeral.stop - 1}")
+    found: list[int] = []
     for _ in range(500):
         port = random.choice(candidates)
+        if port in found:
+            continue
         with socket.socket() as s:
             try:
                 s.bind(("127.0.0.1", port))
             except OSError:
                 continue
-            return port
-    raise RuntimeError(f"no free port in {ports[0]}-{ports[1]}")
+        found.append(port)
+        if len(found) == count:
+            return found
+    raise RuntimeError(f"no {count} free ports in {ports[0]}-{ports[1]}")
 
 
 def new_run_id(tag: str) -> str:

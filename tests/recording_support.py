@@ -16,6 +16,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from tests.distributed_support import free_port as shared_free_port
+from tests.distributed_support import free_ports as shared_free_ports
 
 PORT_RANGE = (27400, 27999)
 ROOT = Path(__file__).resolve().parent.parent
@@ -26,9 +27,26 @@ def free_port() -> int:
     return shared_free_port(PORT_RANGE)
 
 
+def free_ports(count: int) -> list[int]:
+    """``count`` distinct free loopback TCP ports in the recording tests' range."""
+    return shared_free_ports(count, PORT_RANGE)
+
+
 def formation(*args: str) -> list[str]:
     """The ``formation`` command line with this interpreter."""
     return [sys.executable, "-m", "formation", *args]
+
+
+def served_url(proc: subprocess.Popen[str]) -> str:
+    """The first line ``formation view --web`` prints (its URL, once it serves); if it ended
+    without one, the failure names its exit code and its error instead of comparing ``''``."""
+    assert proc.stdout is not None
+    line = proc.stdout.readline().strip()
+    if not line:
+        proc.wait(timeout=20)
+        err = "" if proc.stderr is None else proc.stderr.read()
+        raise AssertionError(f"formation view ended with {proc.returncode} before serving: {err.strip()!r}")
+    return line
 
 
 def run_cli(*args: str, timeout: float = 120.0) -> subprocess.CompletedProcess[str]:

@@ -19,7 +19,7 @@ import pytest
 from formation.cli import main
 from recording import entities as ent
 from recording.screenshot import browser_available, capture, colour_pixels, distinct_colours
-from tests.recording_support import ROOT, alive, children_of, formation, free_port
+from tests.recording_support import ROOT, alive, children_of, formation, free_ports, served_url
 
 REASON = browser_available()
 pytestmark = [pytest.mark.slow, pytest.mark.skipif(REASON is not None, reason=f"no browser: {REASON}")]
@@ -29,12 +29,11 @@ def test_default_blueprint_in_headless_chromium(tmp_path: Path) -> None:
     run = tmp_path / "run"
     assert main(["simulate", str(ROOT / "specs" / "rectangle_2d.toml"), "--out", str(run), "--quiet",
                  "--ticks", "300"]) == 0
-    web, grpc = free_port(), free_port()
+    web, grpc = free_ports(2)
     proc = subprocess.Popen(formation("view", str(run), "--web", "--web-port", str(web), "--grpc-port", str(grpc)),
                             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        assert proc.stdout is not None
-        url = proc.stdout.readline().strip()
+        url = served_url(proc)
         kids = children_of(proc.pid)
         # a software-rendered screenshot itself takes about 4 s here, so two identical ones are already
         # seconds apart: a 1 s settle is enough (the test took 43 s with 3 s, 36 s with 1 s)

@@ -18,7 +18,16 @@ from formation.errors import RunError
 from recording.verify import verify_recording
 from recording.viewer import web_url
 from tests.distributed_support import wait_gone
-from tests.recording_support import ROOT, alive, children_of, formation, free_port, read_recording
+from tests.recording_support import (
+    ROOT,
+    alive,
+    children_of,
+    formation,
+    free_port,
+    free_ports,
+    read_recording,
+    served_url,
+)
 
 
 @pytest.fixture(scope="module")
@@ -49,12 +58,11 @@ def test_view_errors_are_one_line(tmp_path: Path, run_dir: Path, cli: Callable[.
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
 def test_view_web_serves_and_stops_cleanly(run_dir: Path, sig: signal.Signals) -> None:
-    web, grpc = free_port(), free_port()
+    web, grpc = free_ports(2)
     proc = subprocess.Popen(formation("view", str(run_dir), "--web", "--web-port", str(web), "--grpc-port", str(grpc)),
                             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        assert proc.stdout is not None
-        url = proc.stdout.readline().strip()
+        url = served_url(proc)
         assert url == web_url(web, grpc)
         assert url == (f"http://127.0.0.1:{web}/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A{grpc}%2Fproxy"
                        "&renderer=webgl")
@@ -77,13 +85,12 @@ def test_view_web_serves_and_stops_cleanly(run_dir: Path, sig: signal.Signals) -
 
 
 def test_view_web_killed_outright_takes_its_viewer_server_along(run_dir: Path) -> None:
-    web, grpc = free_port(), free_port()
+    web, grpc = free_ports(2)
     proc = subprocess.Popen(formation("view", str(run_dir), "--web", "--web-port", str(web), "--grpc-port", str(grpc)),
                             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
     kids: set[int] = set()
     try:
-        assert proc.stdout is not None
-        assert proc.stdout.readline().strip() == web_url(web, grpc)  # serving
+        assert served_url(proc) == web_url(web, grpc)  # serving
         kids = children_of(proc.pid)
         assert kids, "the viewer server runs as a child"
         proc.kill()  # no chance to clean up: the kernel's parent-death signal must do it
@@ -119,12 +126,11 @@ def test_view_salvages_an_unfinished_recording_first(tmp_path: Path, run_dir: Pa
     os.truncate(rrd, rrd.stat().st_size - 200)  # the footer and the end of the last message are gone
     with pytest.raises(RunError, match="Verification failed"):
         verify_recording(rrd)
-    web, grpc = free_port(), free_port()
+    web, grpc = free_ports(2)
     proc = subprocess.Popen(formation("view", str(run), "--web", "--web-port", str(web), "--grpc-port", str(grpc)),
                             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        assert proc.stdout is not None
-        assert proc.stdout.readline().strip() == web_url(web, grpc)  # serving (after the salvage)
+        assert served_url(proc) == web_url(web, grpc)  # serving (after the salvage)
         proc.send_signal(signal.SIGINT)
         _, err = proc.communicate(timeout=20)
     finally:
