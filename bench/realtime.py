@@ -20,7 +20,9 @@ run and interleaved (the machine drifts), best and median of ``--repeat`` runs:
 
 Where the period goes (emulator runs): CPU per tick of each kind of process (ms), the time the
 processes spent runnable but waiting for a core (run-queue wait per tick, ``/proc/<pid>/schedstat``),
-and the number of runnable processes (``procs_running`` of ``/proc/stat``, sampled every 20 ms).
+and the number of runnable processes (``procs_running`` of ``/proc/stat``, sampled every 20 ms);
+and, for every run, the share of the machine's CPU time a hypervisor stole (``steal`` of
+``/proc/stat``): on a shared VM it swings from 0 to 40 % within an hour, and the figures with it.
 Specs: the paper's rectangle for 4 agents, triangulated strips (``bench/formations.py``) otherwise.
 """
 
@@ -45,6 +47,7 @@ sys.path.insert(0, str(ROOT))
 
 from lockstep import graph_file, spec_for  # noqa: E402
 
+from coordinator.steal import cpu_time, stolen_since  # noqa: E402
 from formation.analysis import analyse  # noqa: E402
 from formation.metrics import target_errors  # noqa: E402
 from formation.model import compile_model  # noqa: E402
@@ -91,6 +94,13 @@ def cpu_and_wait(pid: int) -> tuple[float, float]:
     except (OSError, IndexError):
         return 0.0, 0.0
     return cpu, wait
+
+
+def cpu_model() -> str:
+    for line in Path("/proc/cpuinfo").read_text().splitlines() if Path("/proc/cpuinfo").exists() else []:
+        if line.startswith("model name"):
+            return line.split(":", 1)[1].strip()
+    return platform.processor() or "unknown CPU"
 
 
 def procs_running() -> int:
@@ -176,11 +186,13 @@ class Watch:
 
 
 def emulator(spec: Path, out: Path) -> dict[str, Any]:
+    before = cpu_time()
     proc = subprocess.Popen([sys.executable, "-m", "formation", "run", str(spec), "--out", str(out), "--mode",
                              "realtime", "--no-record", "--quiet"], stderr=subprocess.PIPE, text=True)
     watch = Watch(proc.pid)
     _, err = proc.communicate(timeout=1800)
     where = watch.stop()
+    steal = stolen_since(before) or 0.0
     if proc.returncode != 0:
         raise RuntimeError(f"formation run failed ({proc.returncode}): {err.strip()[-400:]}")
     s: dict[str, Any] = json.loads((out / "summary.json").read_text())
@@ -191,10 +203,11 @@ def emulator(spec: Path, out: Path) -> dict[str, Any]:
             "processes": where["count"],
             "runqueue_wait_ms_per_tick": 1e3 * DT * where["runqueue_wait_rate"],
             "watch_cpu_ms_per_tick": 1e3 * DT * where["watch_cpu_rate"],
-            "procs_running": (where["procs_running_mean"], where["procs_running_max"])}
+            "procs_running": (where["procs_running_mean"], where["procs_running_max"]), "steal": steal}
 
 
 def pattern(n: int, ticks: int, graph: Path) -> dict[str, Any]:
+    before = cpu_time()
     done = subprocess.run([sys.executable, str(ROOT / "bench" / "zenoh_pattern.py"), "--agents", str(n), "--ticks",
                            str(ticks), "--design", "push", "--realtime", str(DT), "--graph", str(graph)],
                           capture_output=True, text=True, timeout=1800, check=False)
@@ -203,7 +216,7 @@ def pattern(n: int, ticks: int, graph: Path) -> dict[str, Any]:
         raise RuntimeError(f"zenoh_pattern failed ({done.returncode}): {done.stderr.strip()[-400:]}")
     r: dict[str, Any] = json.loads(lines[-1])
     return {"stale": r["stale_command_fraction"], "lost": r["lost_reading_fraction"],
-            "latency_ms": r["command_latency_ms"]}
+            "latency_ms": r["command_latency_ms"], "steal": stolen_since(before) or 0.0}
 
 
 def hogs(count: int) -> list[subprocess.Popen[bytes]]:
@@ -242,12 +255,16 @@ def main() -> int:
                     print(f"  n={n:2d} hogs={load} run {r + 1}: emulator stale {100 * emu['stale']:6.2f} % "
                           f"lost {100 * emu['lost']:6.2f} %   pattern stale {100 * pat['stale']:6.2f} % "
                           f"lost {100 * pat['lost']:6.2f} %   final |p-p*| {emu['final_target_error']:.2e} "
-                          f"(reference {ref_error:.2e})", flush=True)
+                          f"(reference {ref_error:.2e})   steal {100 * emu['steal']:.1f} / {100 * pat['steal']:.1f} %",
+                          flush=True)
                 results[f"{n}/{load}"] = {"agents": n, "hogs": load, "reference_final_target_error": ref_error,
                                           "runs": runs}
     print()
-    print(f"machine: {platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}; dt = {DT} s, "
-          f"{ticks} ticks per run, {args.repeat} interleaved runs: best / median")
+    steals = [x[kind]["steal"] for entry in results.values() for x in entry["runs"] for kind in ("emulator", "pattern")]
+    print(f"machine: {cpu_model()}, {platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}; "
+          f"dt = {DT} s, {ticks} ticks per run, {args.repeat} interleaved runs: best / median")
+    print(f"CPU time stolen by the hypervisor during the runs: {100 * min(steals):.1f}-{100 * max(steals):.1f} % "
+          "(0 on bare metal; a run with more than a few % says more about its neighbours than about it)")
     print(f"{'agents':>6} {'hogs':>4} | {'emu stale %':>13} {'emu lost %':>13} | {'push stale %':>13} "
           f"{'push lost %':>13} | {'emu latency ms p50/p99':>22} {'reading age p50/p99':>20} | "
           f"{'final |p-p*| emu / ref':>24}")
@@ -278,9 +295,10 @@ def main() -> int:
         print(f"{entry['agents']:>6} agents, {entry['hogs']} hogs: cpu {cpu} (sum {total:.2f} of "
               f"{1e3 * DT * (os.cpu_count() or 1):.0f} available); run-queue wait "
               f"{med['runqueue_wait_ms_per_tick']:.2f}; runnable {mean:.1f} / {peak}; this watcher "
-              f"{med['watch_cpu_ms_per_tick']:.2f}")
+              f"{med['watch_cpu_ms_per_tick']:.2f}; stolen {100 * med['steal']:.1f} %")
     if args.json:
-        Path(args.json).write_text(json.dumps({"machine": {"cores": os.cpu_count(), "python": platform.python_version(),
+        Path(args.json).write_text(json.dumps({"machine": {"cpu": cpu_model(), "cores": os.cpu_count(),
+                                                           "python": platform.python_version(),
                                                            "time": time.strftime("%Y-%m-%d %H:%M")},
                                                "results": results}, indent=2))
     return 0

@@ -80,17 +80,18 @@ class CheckpointWriter:
 
 
 def finish(core: CoordinatorCore, analysis: Analysis, run_id: str, out_dir: Path, wall_s: float | None,
-           profile: dict[str, float], quiet: bool) -> int:
+           profile: dict[str, float], quiet: bool, cpu_steal: float | None = None) -> int:
     """Write ``summary.json`` (after the last checkpoint), print the summary table, and turn how
     the run ended into the exit code (0, or the interrupt's) or the error the CLI reports.
-    ``wall_s`` None: the run stopped before tick 0, and nothing is written."""
+    ``wall_s`` None: the run stopped before tick 0, and nothing is written. ``cpu_steal``: the
+    fraction of this host's CPU time a hypervisor stole during the tick loop (:mod:`coordinator.steal`)."""
     if wall_s is None:
         assert core.stop is not None
         if core.stop.status == "interrupted":
             print(f"formation: {core.stop.message}; no outputs written", file=sys.stderr)
             return core.stop.exit_code
         raise RunError(core.stop.message)
-    summary = run_summary(core, analysis, run_id, wall_s, profile)
+    summary = run_summary(core, analysis, run_id, wall_s, profile, cpu_steal)
     write_summary(out_dir, summary)
     if not quiet:
         from formation.commands import print_summary

@@ -131,11 +131,12 @@ def recording_table(core: CoordinatorCore) -> dict[str, Any]:
 
 
 def run_summary(core: CoordinatorCore, analysis: Analysis, run_id: str, wall: float,
-                profile: dict[str, float]) -> dict[str, Any]:
+                profile: dict[str, float], cpu_steal: float | None = None) -> dict[str, Any]:
     """``summary.json`` of a distributed run from the coordinator's state at the end.
 
     ``wall`` is the wall time of the tick loop (s); ``profile`` the coordinator's own timing
-    (microseconds per tick, by name).
+    (microseconds per tick, by name); ``cpu_steal`` the fraction (0..1) of the coordinator host's
+    CPU time a hypervisor stole during the tick loop, None where it is not known (not Linux).
     """
     a = analysis
     stop = core.stop
@@ -165,6 +166,7 @@ def run_summary(core: CoordinatorCore, analysis: Analysis, run_id: str, wall: fl
         "processes": process_table(ids, reports, {"pid": os.getpid(), "ppid": os.getppid(),
                                                   "host": socket.gethostname()}),
         "startup_s": core.startup_s,  # the coordinator process's start to tick 0 (every process up)
+        "cpu_steal_fraction": cpu_steal,  # of the coordinator's host, over the tick loop (coordinator/steal.py)
         "truth_resends": c.resends,
         "ignored_messages": c.ignored,
         "query_retries": per_agent(lambda r: r.stats.get("retries")),  # recovery queries (lockstep)

@@ -18,7 +18,7 @@ from pathlib import Path
 from types import FrameType
 from typing import TYPE_CHECKING, Any
 
-from coordinator import outputs
+from coordinator import outputs, steal
 from formation.analysis import Analysis
 from formation.outputs import SUMMARY
 from formation.progress import TickProgress
@@ -161,6 +161,7 @@ class CoordinatorProcess:
         writer = outputs.CheckpointWriter(core, out)
         with TickProgress(core.T, enabled=not self.config.quiet, label=label) as bar:
             t_start = cpu_start = None
+            steal_start: steal.CpuTime | None = None
             checkpoint_at = 0.0
             while core.phase != "done":
                 if self.turns.turn(lambda: core.phase == "done") and core.phase == "running":  # (a full turn)
@@ -172,14 +173,16 @@ class CoordinatorProcess:
                         checkpoint_at = time.perf_counter() + CHECKPOINT_S
                 if t_start is None and core.ran:
                     (out / SUMMARY).unlink(missing_ok=True)  # a stale summary of an earlier run
-                    t_start, cpu_start = time.perf_counter(), time.thread_time()
+                    t_start, cpu_start, steal_start = time.perf_counter(), time.thread_time(), steal.cpu_time()
         writer.close()
         if t_start is None or cpu_start is None:  # stopped before tick 0: nothing was produced
             return outputs.finish(core, self.analysis, self.keys.run_id, out, None, {}, self.config.quiet)
         wall = time.perf_counter() - t_start
         profile = {"cpu_main_thread": 1e6 * (time.thread_time() - cpu_start) / max(core.k, 1)}
+        stolen = steal.stolen_since(steal_start)
         self._write_trajectory()
-        return outputs.finish(core, self.analysis, self.keys.run_id, out, wall, profile, self.config.quiet)
+        return outputs.finish(core, self.analysis, self.keys.run_id, out, wall, profile, self.config.quiet,
+                              cpu_steal=stolen)
 
     def _write_trajectory(self) -> None:
         with self.lock:  # copies: the callbacks go on appending

@@ -139,6 +139,7 @@ def test_realtime_mode_reports_latency_jitter_and_converges(tmp_path: Path) -> N
     # process for a good fraction of a second) and only rules out garbage such as a unit mix-up
     assert 0.0 < s["latency_ms"]["median"] <= s["latency_ms"]["p99"] < 1000.0
     assert s["loop_jitter_ms"]["median"] is not None
+    assert 0.0 <= s["cpu_steal_fraction"] <= 1.0  # read from this Linux machine's /proc/stat
     assert set(s["agents"]) == {"1", "2", "3", "4"}
     model = compile_model(load_spec(spec))
     ticks = s["ticks"]
