@@ -27,6 +27,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pytest
 from numpy.typing import NDArray
 
 from formation.model import compile_model
@@ -141,6 +142,24 @@ def assert_equals_frozen_reference(spec_path: Path, out: Path, agent: int) -> di
 def trajectory(out: Path) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.int64]]:
     with np.load(out / "trajectory.npz") as f:
         return f["t"], f["p"], f["ids"]
+
+
+#: Above this share of the CPU time stolen by a hypervisor (``summary.json`` ``cpu_steal_fraction``),
+#: a real-time run of the paper's rectangle says nothing about the emulator: seen on a shared VM,
+#: 38 % stolen made 69 % of its commands stale, and the rectangle (``dt * lambda_max`` = 1.36: a
+#: command one period late makes its loop unstable) swung 1.8 m off its shape 9 s into the run.
+#: Calm hours of that VM stole 0-1.4 %.
+JUDGE_REALTIME_BELOW_STEAL = 0.10
+
+
+def skip_convergence_if_stolen(summary: dict[str, Any]) -> None:
+    """Skip the rest of a real-time test (its convergence checks) if the hypervisor took the time
+    it needed (:data:`JUDGE_REALTIME_BELOW_STEAL`); the checks before it have run."""
+    stolen = summary.get("cpu_steal_fraction")
+    if stolen is not None and stolen > JUDGE_REALTIME_BELOW_STEAL:
+        pytest.skip(f"the hypervisor stole {100 * stolen:.0f} % of this machine's CPU time during the run "
+                    f"({100 * summary['timing']['stale_command_fraction']:.0f} % stale commands): its convergence "
+                    "cannot be judged here")
 
 
 def wait_checkpoint(out: Path, proc: subprocess.Popen[Any], ticks: int = 1, timeout: float = 60.0) -> int:

@@ -56,6 +56,7 @@ STOP_GRACE_S = 10.0
 #: Summary fields that legitimately differ between two runs of the same lockstep spec.
 RUN_SPECIFIC = {
     "wall_time_s", "ticks_per_s", "startup_s",  # wall-clock timing
+    "cpu_steal_fraction",           # what the hypervisor took from this machine meanwhile
     "profile_us_per_tick",          # wall-clock timing
     "truth_resends",                # re-sends after a wall-clock timeout (0 on an idle machine)
     "processes",                    # pids and host names

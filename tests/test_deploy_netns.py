@@ -34,7 +34,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tests.distributed_support import cmdline, wait_checkpoint
+from tests.distributed_support import cmdline, skip_convergence_if_stolen, wait_checkpoint
 from tests.netns_support import Host, StarTestbed, ip, net_namespace
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -283,6 +283,7 @@ def test_realtime_survives_a_link_outage_and_recovers(testbed: None, cluster: Cl
     for start, length in coasting.values():
         assert length * dt >= 0.5 * outage, coasting
         assert t_cut - 0.5 <= start * dt <= t_cut + outage, (coasting, t_cut)
+    skip_convergence_if_stolen(summary)
     after = t >= t_cut + outage
     peak = float(np.max(err[after]))
     final = float(err[-1])

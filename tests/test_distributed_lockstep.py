@@ -26,6 +26,7 @@ from tests.distributed_support import (
     new_run_id,
     reference,
     router,
+    skip_convergence_if_stolen,
     summary,
     trajectory,
     wait_gone,
@@ -156,6 +157,7 @@ def test_realtime_mode_reports_latency_jitter_and_converges(tmp_path: Path) -> N
         assert stats["reading_age_ms"]["count"] == stats["readings"] - stats["lost_readings"], stats
     _, p, _ = trajectory(out)
     assert p.shape[0] == 151
+    skip_convergence_if_stolen(s)
     # wall-clock timing differs from lockstep, but the control still works: the error shrinks
     initial = float(np.max(np.abs(distance_errors(model, p[0]))))
     assert s["max_distance_error"] < 0.1 * initial
