@@ -28,7 +28,9 @@ patterns run on exactly the spec's graph, so ticks/s compare directly.
 The table gives best-of (median) ticks/s per kind, the emulator's ratio to the push pattern (of
 the best runs, and the median of the per-run ratios), its agent-ticks/s (n x ticks/s: the
 scaling figure) and its start-up (``summary.json`` ``startup_s``: the coordinator's start to
-tick 0, i.e. the slowest process's start-up, median of the runs).
+tick 0, i.e. the slowest process's start-up, median of the runs). Each round prints the share of
+the machine's CPU time a hypervisor stole during it (:mod:`coordinator.steal`); the machine line
+gives its range: on a shared VM a round with 10 % stolen ran at half the speed of a calm one.
 """
 
 from __future__ import annotations
@@ -52,6 +54,7 @@ sys.path.insert(0, str(ROOT))
 
 from formations import strip_spec  # noqa: E402
 
+from coordinator.steal import cpu_time, stolen_since  # noqa: E402
 from formation.model import compile_model  # noqa: E402
 from formation.reference import simulate  # noqa: E402
 from formation.spec import load_spec  # noqa: E402
@@ -111,6 +114,14 @@ def pattern(n: int, ticks: int, design: str, graph: Path) -> dict[str, Any]:
     return data
 
 
+def cpu_model() -> str:
+    """The CPU's model name (``/proc/cpuinfo``), for the machine line of a benchmark."""
+    for line in Path("/proc/cpuinfo").read_text().splitlines() if Path("/proc/cpuinfo").exists() else []:
+        if line.startswith("model name"):
+            return line.split(":", 1)[1].strip()
+    return platform.processor() or "unknown CPU"
+
+
 def profile(summary: dict[str, Any]) -> dict[str, float]:
     prof = summary["profile_us_per_tick"]
     return {f"coord_{k}": float(v) for k, v in prof["coordinator"].items()}
@@ -139,6 +150,7 @@ def main() -> int:
             runs: list[dict[str, float]] = []
             best_profile: dict[str, float] = {}
             for r in range(args.repeat):
+                before = cpu_time()
                 run: dict[str, float] = {"reference": reference_ticks_per_s(spec)}
                 run["push"] = float(pattern(n, ticks, "push", graph)["ticks_per_s"])
                 emu = emulator(spec, tmp / f"out_{n}_{r}")
@@ -148,11 +160,13 @@ def main() -> int:
                     run["query"] = float(pattern(n, ticks, "channels", graph)["ticks_per_s"])
                 if "advanced" in kinds:
                     run["advanced"] = float(pattern(n, ticks, "push-advanced", graph)["ticks_per_s"])
+                run["steal"] = stolen_since(before) or 0.0
                 if run["emulator"] >= max((x["emulator"] for x in runs), default=0.0):
                     best_profile = profile(emu)
                 runs.append(run)
                 print(f"  n={n:3d} run {r + 1}: " + "  ".join(f"{k} {run[k]:8.1f}" for k in kinds if k in run)
-                      + f"  ticks/s, start-up {run['startup_s']:.1f} s   (load {os.getloadavg()[0]:.1f})", flush=True)
+                      + f"  ticks/s, start-up {run['startup_s']:.1f} s   (load {os.getloadavg()[0]:.1f}, "
+                      f"steal {100 * run['steal']:.1f} %)", flush=True)
             results[n] = {"ticks": ticks, "runs": runs, "profile": best_profile,
                           "best": {k: max(x[k] for x in runs) for k in kinds},
                           "median": {k: statistics.median(x[k] for x in runs) for k in kinds},
@@ -160,9 +174,10 @@ def main() -> int:
                           "startup_s": statistics.median(x["startup_s"] for x in runs)}
 
     print()
-    print(f"machine: {platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}, "
+    steals = [x["steal"] for b in results.values() for x in b["runs"]]
+    print(f"machine: {cpu_model()}, {platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}, "
           f"load average {os.getloadavg()[0]:.1f} at the end; best of {args.repeat} interleaved runs "
-          f"(median in brackets)")
+          f"(median in brackets); CPU time stolen by the hypervisor {100 * min(steals):.1f}-{100 * max(steals):.1f} %")
     head = f"{'agents':>6} {'ticks':>6} " + " ".join(f"{k:>18}" for k in kinds)
     print(head + f" {'emu/push best':>14} {'emu/push median run':>20} {'agent-ticks/s':>14} {'start-up s':>11}")
     for n, b in results.items():
@@ -174,7 +189,8 @@ def main() -> int:
             print(f"{'':>6} advanced / plain push: best {b['best']['advanced'] / b['best']['push']:.2f}, "
                   f"median run {statistics.median(ratios):.2f}")
     if args.json:
-        Path(args.json).write_text(json.dumps({"machine": {"cores": os.cpu_count(), "python": platform.python_version(),
+        Path(args.json).write_text(json.dumps({"machine": {"cpu": cpu_model(), "cores": os.cpu_count(),
+                                                           "python": platform.python_version(),
                                                            "time": time.strftime("%Y-%m-%d %H:%M")},
                                                "results": {str(k): v for k, v in results.items()}}, indent=2))
     return 0

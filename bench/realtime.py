@@ -45,7 +45,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "bench"))
 sys.path.insert(0, str(ROOT))
 
-from lockstep import graph_file, spec_for  # noqa: E402
+from lockstep import cpu_model, graph_file, spec_for  # noqa: E402
 
 from coordinator.steal import cpu_time, stolen_since  # noqa: E402
 from formation.analysis import analyse  # noqa: E402
@@ -94,13 +94,6 @@ def cpu_and_wait(pid: int) -> tuple[float, float]:
     except (OSError, IndexError):
         return 0.0, 0.0
     return cpu, wait
-
-
-def cpu_model() -> str:
-    for line in Path("/proc/cpuinfo").read_text().splitlines() if Path("/proc/cpuinfo").exists() else []:
-        if line.startswith("model name"):
-            return line.split(":", 1)[1].strip()
-    return platform.processor() or "unknown CPU"
 
 
 def procs_running() -> int:
