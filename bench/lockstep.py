@@ -30,7 +30,8 @@ the best runs, and the median of the per-run ratios), its agent-ticks/s (n x tic
 scaling figure) and its start-up (``summary.json`` ``startup_s``: the coordinator's start to
 tick 0, i.e. the slowest process's start-up, median of the runs). Each round prints the share of
 the machine's CPU time a hypervisor stole during it (:mod:`coordinator.steal`); the machine line
-gives its range: on a shared VM a round with 10 % stolen ran at half the speed of a calm one.
+gives its range: on a shared VM, a run of this script with 10 % stolen reached about half the
+median ticks/s of one with about 1 % (README, Performance).
 """
 
 from __future__ import annotations
@@ -116,7 +117,11 @@ def pattern(n: int, ticks: int, design: str, graph: Path) -> dict[str, Any]:
 
 def cpu_model() -> str:
     """The CPU's model name (``/proc/cpuinfo``), for the machine line of a benchmark."""
-    for line in Path("/proc/cpuinfo").read_text().splitlines() if Path("/proc/cpuinfo").exists() else []:
+    try:
+        lines = Path("/proc/cpuinfo").read_text().splitlines()
+    except OSError:
+        lines = []
+    for line in lines:
         if line.startswith("model name"):
             return line.split(":", 1)[1].strip()
     return platform.processor() or "unknown CPU"
