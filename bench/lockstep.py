@@ -127,6 +127,18 @@ def cpu_model() -> str:
     return platform.processor() or "unknown CPU"
 
 
+def stolen(fraction: float | None) -> str:
+    """A share of CPU time stolen (:func:`coordinator.steal.stolen_since`) as a percentage, or "n/a"
+    where ``/proc/stat`` could not be read (not 0: unknown is not none)."""
+    return "n/a" if fraction is None else f"{100 * fraction:.1f} %"
+
+
+def stolen_range(fractions: list[float | None]) -> str:
+    """The range of the known shares in ``fractions`` as percentages ("n/a" if none is known)."""
+    known = [x for x in fractions if x is not None]
+    return f"{100 * min(known):.1f}-{100 * max(known):.1f} %" if known else "n/a"
+
+
 def profile(summary: dict[str, Any]) -> dict[str, float]:
     prof = summary["profile_us_per_tick"]
     return {f"coord_{k}": float(v) for k, v in prof["coordinator"].items()}
@@ -152,11 +164,11 @@ def main() -> int:
             ticks = max(100, round(args.scale * BASE_TICKS * 4 / n))
             spec = spec_for(n, ticks, tmp)
             graph = graph_file(spec)
-            runs: list[dict[str, float]] = []
+            runs: list[dict[str, Any]] = []
             best_profile: dict[str, float] = {}
             for r in range(args.repeat):
                 before = cpu_time()
-                run: dict[str, float] = {"reference": reference_ticks_per_s(spec)}
+                run: dict[str, Any] = {"reference": reference_ticks_per_s(spec)}
                 run["push"] = float(pattern(n, ticks, "push", graph)["ticks_per_s"])
                 emu = emulator(spec, tmp / f"out_{n}_{r}")
                 run["emulator"] = float(emu["ticks_per_s"])
@@ -165,13 +177,13 @@ def main() -> int:
                     run["query"] = float(pattern(n, ticks, "channels", graph)["ticks_per_s"])
                 if "advanced" in kinds:
                     run["advanced"] = float(pattern(n, ticks, "push-advanced", graph)["ticks_per_s"])
-                run["steal"] = stolen_since(before) or 0.0
+                run["steal"] = stolen_since(before)
                 if run["emulator"] >= max((x["emulator"] for x in runs), default=0.0):
                     best_profile = profile(emu)
                 runs.append(run)
                 print(f"  n={n:3d} run {r + 1}: " + "  ".join(f"{k} {run[k]:8.1f}" for k in kinds if k in run)
                       + f"  ticks/s, start-up {run['startup_s']:.1f} s   (load {os.getloadavg()[0]:.1f}, "
-                      f"steal {100 * run['steal']:.1f} %)", flush=True)
+                      f"steal {stolen(run['steal'])})", flush=True)
             results[n] = {"ticks": ticks, "runs": runs, "profile": best_profile,
                           "best": {k: max(x[k] for x in runs) for k in kinds},
                           "median": {k: statistics.median(x[k] for x in runs) for k in kinds},
@@ -182,7 +194,7 @@ def main() -> int:
     steals = [x["steal"] for b in results.values() for x in b["runs"]]
     print(f"machine: {cpu_model()}, {platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}, "
           f"load average {os.getloadavg()[0]:.1f} at the end; best of {args.repeat} interleaved runs "
-          f"(median in brackets); CPU time stolen by the hypervisor {100 * min(steals):.1f}-{100 * max(steals):.1f} %")
+          f"(median in brackets); CPU time stolen by the hypervisor {stolen_range(steals)}")
     head = f"{'agents':>6} {'ticks':>6} " + " ".join(f"{k:>18}" for k in kinds)
     print(head + f" {'emu/push best':>14} {'emu/push median run':>20} {'agent-ticks/s':>14} {'start-up s':>11}")
     for n, b in results.items():

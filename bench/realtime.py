@@ -45,7 +45,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "bench"))
 sys.path.insert(0, str(ROOT))
 
-from lockstep import cpu_model, graph_file, spec_for  # noqa: E402
+from lockstep import cpu_model, graph_file, spec_for, stolen, stolen_range  # noqa: E402
 
 from coordinator.steal import cpu_time, stolen_since  # noqa: E402
 from formation.analysis import analyse  # noqa: E402
@@ -185,7 +185,7 @@ def emulator(spec: Path, out: Path) -> dict[str, Any]:
     watch = Watch(proc.pid)
     _, err = proc.communicate(timeout=1800)
     where = watch.stop()
-    steal = stolen_since(before) or 0.0
+    steal = stolen_since(before)
     if proc.returncode != 0:
         raise RuntimeError(f"formation run failed ({proc.returncode}): {err.strip()[-400:]}")
     s: dict[str, Any] = json.loads((out / "summary.json").read_text())
@@ -209,7 +209,7 @@ def pattern(n: int, ticks: int, graph: Path) -> dict[str, Any]:
         raise RuntimeError(f"zenoh_pattern failed ({done.returncode}): {done.stderr.strip()[-400:]}")
     r: dict[str, Any] = json.loads(lines[-1])
     return {"stale": r["stale_command_fraction"], "lost": r["lost_reading_fraction"],
-            "latency_ms": r["command_latency_ms"], "steal": stolen_since(before) or 0.0}
+            "latency_ms": r["command_latency_ms"], "steal": stolen_since(before)}
 
 
 def hogs(count: int) -> list[subprocess.Popen[bytes]]:
@@ -248,7 +248,7 @@ def main() -> int:
                     print(f"  n={n:2d} hogs={load} run {r + 1}: emulator stale {100 * emu['stale']:6.2f} % "
                           f"lost {100 * emu['lost']:6.2f} %   pattern stale {100 * pat['stale']:6.2f} % "
                           f"lost {100 * pat['lost']:6.2f} %   final |p-p*| {emu['final_target_error']:.2e} "
-                          f"(reference {ref_error:.2e})   steal {100 * emu['steal']:.1f} / {100 * pat['steal']:.1f} %",
+                          f"(reference {ref_error:.2e})   steal {stolen(emu['steal'])} / {stolen(pat['steal'])}",
                           flush=True)
                 results[f"{n}/{load}"] = {"agents": n, "hogs": load, "reference_final_target_error": ref_error,
                                           "runs": runs}
@@ -256,7 +256,7 @@ def main() -> int:
     steals = [x[kind]["steal"] for entry in results.values() for x in entry["runs"] for kind in ("emulator", "pattern")]
     print(f"machine: {cpu_model()}, {platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}; "
           f"dt = {DT} s, {ticks} ticks per run, {args.repeat} interleaved runs: best / median")
-    print(f"CPU time stolen by the hypervisor during the runs: {100 * min(steals):.1f}-{100 * max(steals):.1f} % "
+    print(f"CPU time stolen by the hypervisor during the runs: {stolen_range(steals)} "
           "(0 on bare metal; a run with more than a few % says more about its neighbours than about it)")
     print(f"{'agents':>6} {'hogs':>4} | {'emu stale %':>13} {'emu lost %':>13} | {'push stale %':>13} "
           f"{'push lost %':>13} | {'emu latency ms p50/p99':>22} {'reading age p50/p99':>20} | "
@@ -288,7 +288,7 @@ def main() -> int:
         print(f"{entry['agents']:>6} agents, {entry['hogs']} hogs: cpu {cpu} (sum {total:.2f} of "
               f"{1e3 * DT * (os.cpu_count() or 1):.0f} available); run-queue wait "
               f"{med['runqueue_wait_ms_per_tick']:.2f}; runnable {mean:.1f} / {peak}; this watcher "
-              f"{med['watch_cpu_ms_per_tick']:.2f}; stolen {100 * med['steal']:.1f} %")
+              f"{med['watch_cpu_ms_per_tick']:.2f}; stolen {stolen(med['steal'])}")
     if args.json:
         Path(args.json).write_text(json.dumps({"machine": {"cpu": cpu_model(), "cores": os.cpu_count(),
                                                            "python": platform.python_version(),
