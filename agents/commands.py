@@ -28,7 +28,7 @@ def register(sub: Any) -> None:
 
 
 def cmd_agent(args: argparse.Namespace) -> int:
-    from formation.validation import load_checked_spec
+    from formation.analysis import load_checked_spec
     from transport.flags import secure_options
     from transport.keys import KeySpace, check_run_id
     from transport.session import client_options

@@ -113,9 +113,9 @@ def cmd_router(args: argparse.Namespace) -> int:
 
 
 def cmd_coordinator(args: argparse.Namespace) -> int:
+    from formation.analysis import load_checked_spec
     from formation.commands import positive_int
     from formation.outputs import prepare_out_dir, write_spec_copy
-    from formation.validation import load_checked_spec
     from transport.session import client_options
 
     _positive(args.wait_agents, "--wait-agents")
@@ -151,8 +151,8 @@ def _run_tls(args: argparse.Namespace) -> Any:
 
 def cmd_run(args: argparse.Namespace) -> int:
     from coordinator.launcher import Launcher, check_port, listening, new_run_id, spawn_live_viewer
+    from formation.analysis import load_checked_spec
     from formation.outputs import prepare_out_dir
-    from formation.validation import load_checked_spec
     from transport.security import run_neighbours
     from transport.session import check_endpoint, check_lease
 

@@ -102,8 +102,8 @@ def _tls_dir(args: argparse.Namespace) -> Path | None:
 
 def cmd_compose(args: argparse.Namespace) -> int:
     from deploy.compose import DEFAULT_IMAGE, ComposeOptions, check_run_id, compose_text, relative_to
+    from formation.analysis import load_checked_spec
     from formation.outputs import atomic_write_bytes
-    from formation.validation import load_checked_spec
 
     if args.run_id is not None:
         check_run_id(args.run_id)
@@ -149,7 +149,7 @@ def _file_name(out: Path | None, secure: bool) -> str | None:
 
 
 def cmd_secrets(args: argparse.Namespace) -> int:
-    from formation.validation import load_checked_spec
+    from formation.analysis import load_checked_spec
     from transport.keys import KeySpace, check_run_id
     from transport.security import replace_run_security, run_neighbours, tls_from_flags
 

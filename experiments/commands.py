@@ -119,8 +119,8 @@ def cmd_sweep(args: argparse.Namespace, make_engine: Callable[..., Engine] | Non
     single_threaded_blas()
     _check_args(args)
     from experiments.grid import parse_axes
+    from formation.analysis import load_checked_spec
     from formation.outputs import prepare_out_dir
-    from formation.validation import load_checked_spec
 
     spec, analysis = load_checked_spec(args.spec)
     axes = parse_axes(spec, noise=args.noise, delay=args.delay, loss=args.loss, misalign_deg=args.misalign_deg,

@@ -10,9 +10,9 @@ from typing import Any
 
 import numpy as np
 
+from formation.analysis import load_checked_spec
 from formation.errors import UsageError
 from formation.outputs import prepare_out_dir, write_spec_copy, write_summary, write_trajectory
-from formation.validation import load_checked_spec
 
 
 def register(sub: Any) -> None:

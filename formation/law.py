@@ -39,7 +39,7 @@ frame is aligned, every other agent gets a random frame, and a rotated frame on 
 is an error unless it says ``allow_misaligned = true`` (a compass error).
 
 **Target.** A law with ``needs_target = True`` gets the realised target of the spec
-(:func:`formation.analysis.realise_target`, what ``formation check`` prints): a deterministic
+(:func:`formation.model.realise_target`, what ``formation check`` prints): a deterministic
 function of the spec, computed in every process that binds the law (the coordinator, the
 reference, each agent), so every process has the same numbers.
 """

@@ -1,4 +1,6 @@
-"""The compiled formation: the spec turned into the arrays every backend computes with.
+"""The compiled formation: the spec turned into the arrays every backend computes with, and its
+realised target (:func:`realise_target`: the well-posedness checks of ``formation check`` and a
+configuration meeting every distance and orientation constraint, ``FormationModel.realised``).
 
 Agents are indexed ``0..n-1`` in ascending id order. Neighbour tables are padded to the
 largest degree ``K``; a padded slot points at the agent itself with desired distance 0 and no
@@ -17,6 +19,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 from numpy.typing import NDArray
 
+from formation.errors import IllPosedError
 from formation.frames import (
     STREAM_FRAME,
     agent_rng,
@@ -26,16 +29,26 @@ from formation.frames import (
     rotation_2d,
     rotation_rpy,
 )
+from formation.rigidity import (
+    degeneracy_tolerance,
+    generic_rank,
+    infinitesimal_rank,
+    realise,
+    reflect,
+    rigid_rank,
+)
 from formation.spec import FormationSpec
 
 if TYPE_CHECKING:
-    from formation.analysis import RealisedTarget
     from formation.dynamics import BoundDynamics
     from formation.law import AgentLaw, BoundLaw
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 BoolArray = NDArray[np.bool_]
+
+#: Relative tolerance (times the largest distance) below which constraints count as met.
+REALISATION_TOL = 1e-9
 
 
 @dataclass(frozen=True)
@@ -110,10 +123,8 @@ class FormationModel:
 
     @cached_property
     def realised(self) -> RealisedTarget:
-        """The realised target of the spec (:func:`formation.analysis.realise_target`; imports
-        scipy): computed on first use, once per model, the same numbers in every process."""
-        from formation.analysis import realise_target
-
+        """The realised target of the spec (:func:`realise_target`; a large target imports scipy):
+        computed on first use, once per model, the same numbers in every process."""
         return realise_target(self)
 
     @cached_property
@@ -232,3 +243,125 @@ def compile_model(spec: FormationSpec) -> FormationModel:
         slot_index=slot_index, slot_valid=slot_valid, slot_distance_sq=slot_d2,
         slot_desired=slot_desired, slot_oriented=slot_oriented, headings=headings,
     )
+
+
+def _orientation_checks(model: FormationModel) -> tuple[int, int, bool]:
+    spec, d = model.spec, model.d
+    mo = model.orient_edges.shape[0]
+    agents = len(spec.orientation_agent_ids)
+    vec_rank = int(np.linalg.matrix_rank(model.orient_vectors, tol=1e-9)) if mo else 0
+    shares = False
+    if mo >= 2:
+        counts = np.bincount(model.orient_edges.reshape(-1), minlength=model.n)
+        shares = bool(counts.max() >= 2)
+    if mo == 0:
+        return agents, vec_rank, shares  # shape-only control: orientation is not controlled
+    if d == 3 and mo < 2:
+        pair = list(spec.orientation[0].agents)
+        raise IllPosedError(
+            "orientation",
+            f"1 orientation edge {pair} ({agents} orientation agents) cannot fix a 3-D orientation; "
+            "need at least 2 edges with non-parallel vectors (3 orientation agents)",
+        )
+    if d == 3 and vec_rank < 2:
+        pairs = [list(o.agents) for o in spec.orientation]
+        raise IllPosedError(
+            "orientation",
+            f"the orientation vectors of edges {pairs} are parallel (collinear); "
+            "3-D needs two non-parallel orientation vectors",
+        )
+    return agents, vec_rank, shares
+
+
+@dataclass(frozen=True)
+class RealisedTarget:
+    """The realised target of a formation and the checks made on the way (see :func:`realise_target`)."""
+
+    generic_rank: int
+    required_rank: int
+    target: FloatArray  # (n, d), centroid = initial centroid
+    residual: float
+    target_rank: int
+    orientation_agents: int
+    orientation_rank: int
+    orientation_shares_agent: bool
+    minimal_orientation: bool
+    reflected: FloatArray | None
+    distance_to_target: float
+    distance_to_reflected: float | None
+    warnings: tuple[str, ...]
+
+
+def realise_target(model: FormationModel, seed: int = 0) -> RealisedTarget:
+    """Check that the formation is well posed and realise its target (what ``formation check``
+    prints); a deterministic function of the spec (``seed`` drives the generic-rank test and the
+    realisation's restarts). Raises :class:`IllPosedError`.
+
+    Every process that binds a law needing the target computes this (``model.realised``), so it
+    depends on nothing but the spec.
+    """
+    n, d = model.n, model.d
+    rng = np.random.default_rng(seed)
+    required = rigid_rank(n, d)
+    g_rank = generic_rank(model.edges, n, d, rng)
+    if g_rank < required:
+        missing = required - g_rank
+        raise IllPosedError(
+            "edges",
+            f"the graph is not rigid in {d}-D: rank of the rigidity matrix is {g_rank}, "
+            f"needs {required} = {d}*{n} - {d * (d + 1) // 2}; {missing} independent distance "
+            f"constraint{'s' if missing > 1 else ''} missing",
+        )
+    agents_o, vec_rank, shares = _orientation_checks(model)
+    empty_e = np.zeros((0, 2), dtype=np.int64)
+    empty_v = np.zeros((0, d))
+    scale = max(float(model.distances.max()), 1.0)
+    shape_only = realise(model.positions0, model.edges, model.distances, empty_e, empty_v, rng)
+    if shape_only.residual > REALISATION_TOL * scale:
+        raise IllPosedError(
+            "edges",
+            f"the distances cannot be realised in {d}-D: best configuration found misses a "
+            f"constraint by {shape_only.residual:.3g} m after {shape_only.attempts} attempts",
+        )
+    if model.orient_edges.shape[0]:
+        full = realise(shape_only.positions, model.edges, model.distances, model.orient_edges,
+                       model.orient_vectors, rng)
+        if full.residual > REALISATION_TOL * scale:
+            raise IllPosedError(
+                "orientation",
+                f"the orientation vectors are inconsistent with the distances: no {d}-D "
+                f"configuration meets both (best misses by {full.residual:.3g} m)",
+            )
+        target, residual = full.positions, full.residual
+    else:
+        target, residual = shape_only.positions, shape_only.residual
+    t_rank = infinitesimal_rank(target, model.edges, abs_tol=degeneracy_tolerance(residual, scale))
+    if t_rank < required:
+        raise IllPosedError(
+            "edges",
+            f"the target formation is not infinitesimally rigid (Theorem 1): rank R = {t_rank}, "
+            f"needs {required}; the realisation is degenerate (e.g. collinear)",
+        )
+
+    p0 = model.positions0
+    minimal = bool(model.orient_edges.shape[0]) and vec_rank == d - 1
+    reflected = None
+    dist_reflected = None
+    dist_target = float(np.linalg.norm(p0 - target))
+    warnings: list[str] = []
+    if minimal:
+        mirror = reflect(target, model.orient_vectors)
+        dist_mirror = float(np.linalg.norm(p0 - mirror))
+        if dist_mirror < dist_target:  # the mirror image is the nearer realisation: it is the target
+            target, mirror, dist_target, dist_mirror = mirror, target, dist_mirror, dist_target
+        reflected, dist_reflected = mirror, dist_mirror
+        if dist_target > 0.7 * dist_mirror:
+            warnings.append(
+                f"reflection ambiguity: the initial formation is {dist_target:.3g} m from the target "
+                f"and {dist_mirror:.3g} m from its mirror image; the run may converge to the mirror image"
+            )
+    if not shares and model.orient_edges.shape[0] >= 2:
+        warnings.append("orientation edges share no agent (the paper's construction picks adjacent edges; "
+                        "non-parallel vectors are what the linearisation needs)")
+    return RealisedTarget(g_rank, required, target, residual, t_rank, agents_o, vec_rank, shares, minimal,
+                          reflected, dist_target, dist_reflected, tuple(warnings))

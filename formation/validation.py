@@ -1,4 +1,5 @@
-"""Validation of user input: field validators, and the one full check of a spec file.
+"""Validation of user input: the field validators (the one full check of a spec file is
+:func:`formation.analysis.load_checked_spec`).
 
 Field validators give one-line errors naming the field, the value and what was expected.
 
@@ -6,17 +7,6 @@ Every user-facing value (a spec field, a plug-in's parameter) is checked with th
 every message has the same form, e.g. ``control.shape_gain: expected a number > 0, got -1``
 and ``run.dtt: unknown key 'dtt'; did you mean 'dt'?``. They raise
 :class:`~formation.errors.SpecError` with ``field`` the dotted path of the value.
-
-:func:`load_checked_spec` is the one validation of a spec file, shared by every command that takes
-a SPEC: it reads and parses the file (:func:`formation.spec.load_spec`: structure, types, ranges)
-and checks that the formation is well posed (:func:`formation.analysis.analyse`: rigidity, a
-realisation of the distances and orientation vectors, infinitesimal rigidity of the target, enough
-non-parallel orientation vectors in 3-D): exactly what ``formation check`` does. Every command
-that takes a SPEC (``check``, ``simulate``, ``run``, ``coordinator``, ``agent``, ``recorder``,
-``sweep``, ``compose``, ``secrets``, ``check-law`` with a spec, and any new one) calls it before
-it opens a connection, starts a process or writes a file, so a bad spec is the same single line
-and exit code 2 everywhere (``tests/test_bad_input.py`` runs every subcommand with a SPEC
-argument, found in the parser, on a corpus of malformed specs).
 """
 
 from __future__ import annotations
@@ -24,15 +14,9 @@ from __future__ import annotations
 import difflib
 import math
 from collections.abc import Mapping, Sequence
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 from formation.errors import SpecError
-
-if TYPE_CHECKING:  # the analysis pulls in scipy, and formation.spec imports this module
-    from pathlib import Path
-
-    from formation.analysis import Analysis
-    from formation.spec import FormationSpec
 
 
 def fail(path: str, message: str) -> SpecError:
@@ -113,16 +97,3 @@ def boolean(value: Any, path: str) -> bool:
     if not isinstance(value, bool):
         raise fail(path, f"expected true or false, got {show(value)}")
     return value
-
-
-def load_checked_spec(path: str | Path) -> tuple[FormationSpec, Analysis]:
-    """The spec in ``path`` and its analysis; :class:`~formation.errors.SpecError` (or its
-    subclass ``IllPosedError``) attributed to the file when it is malformed or ill posed."""
-    from formation.analysis import analyse
-    from formation.spec import load_spec
-
-    spec = load_spec(path)
-    try:
-        return spec, analyse(spec)
-    except SpecError as err:
-        raise err.with_source(str(path)) from None

@@ -70,8 +70,8 @@ def register(sub: Any) -> None:
 
 
 def cmd_recorder(args: argparse.Namespace) -> int:
+    from formation.analysis import load_checked_spec
     from formation.outputs import prepare_out_dir
-    from formation.validation import load_checked_spec
     from transport.flags import require_recording, secure_options
     from transport.keys import KeySpace, check_run_id
     from transport.session import client_options

@@ -297,7 +297,7 @@ def test_a_local_cluster_gives_the_same_bytes(tmp_path: Path, expected: bytes,
     from experiments.engines import DaskEngine
     from experiments.grid import parse_axes
     from experiments.sweep import SweepConfig, run_sweep
-    from formation.validation import load_checked_spec
+    from formation.analysis import load_checked_spec
 
     monkeypatch.setenv("DASK_LOGGING__DISTRIBUTED", "critical")  # what the sweep sets; undone after the test
     spec, analysis = load_checked_spec(RECTANGLE)

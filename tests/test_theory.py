@@ -260,7 +260,7 @@ def test_validating_a_small_spec_does_not_import_scipy() -> None:
     import subprocess
     import sys
 
-    code = ("import sys; from formation.validation import load_checked_spec; "
+    code = ("import sys; from formation.analysis import load_checked_spec; "
             f"load_checked_spec({str(SPECS / 'rectangle_2d.toml')!r}); print('scipy' in sys.modules)")
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True)
     assert done.stdout.strip() == "False"
