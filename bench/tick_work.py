@@ -18,9 +18,9 @@ dynamics``; its truths then carry the state beyond position).
 (:class:`Disturbance`: 16 MB of memory written and some unrelated Python run, untimed), as the
 other processes of a run disturb them on a 2-core machine: a 20-agent lockstep run has 22
 processes taking turns on two cores, so each callback starts with little of its code and data in
-the caches. On the 2-core AMD EPYC VM this model gave an agent of the 20-agent strip 34 + 128 us
-per tick (its truth, then its four neighbours' positions), against 41 + 112 us measured inside a
-real run with ``time.thread_time()`` around the same calls: 4-5 times the warm figure.
+the caches. On the 2-core AMD EPYC VM this model gave agent 8 of the 20-agent strip 26 + 101 us
+per tick (its truth, then its four neighbours' positions; warm: 5 + 19 us), against 41-42 +
+112-121 us measured inside a real run with ``time.thread_time()`` around the same calls.
 ``--agents N`` uses the triangulated strip of ``bench/formations.py`` instead of ``--spec``, and
 ``--agent ID`` picks the agent (default: the lowest id).
 """
@@ -153,8 +153,12 @@ def main() -> int:
     with tempfile.TemporaryDirectory(prefix="tick-work-") as tmp:
         spec = args.spec
         if args.agents is not None:
+            if args.agents < 3:
+                parser.error(f"--agents: expected a strip of at least 3 agents, got {args.agents}")
             spec = Path(tmp) / f"strip_{args.agents}.toml"
             spec.write_text(strip_spec(args.agents, args.ticks + 1))
+        if args.agent is not None and args.agent not in load_model(spec, None).ids:
+            parser.error(f"--agent: expected an agent id of {spec.name}, got {args.agent}")
         name = f"{spec.name}{f' ({args.dynamics})' if args.dynamics else ''}"
         report(name, spec, args.ticks, args.repeat, args.dynamics, args.agent, None, "warm")
         if args.cold:
