@@ -127,6 +127,12 @@ def cpu_model() -> str:
     return platform.processor() or "unknown CPU"
 
 
+def machine_record() -> dict[str, Any]:
+    """The machine a benchmark ran on, for its ``--json`` file."""
+    return {"cpu": cpu_model(), "cores": os.cpu_count(), "python": platform.python_version(),
+            "time": time.strftime("%Y-%m-%d %H:%M")}
+
+
 def stolen(fraction: float | None) -> str:
     """A share of CPU time stolen (:func:`coordinator.steal.stolen_since`) as a percentage, or "n/a"
     where ``/proc/stat`` could not be read (not 0: unknown is not none)."""
@@ -206,9 +212,7 @@ def main() -> int:
             print(f"{'':>6} advanced / plain push: best {b['best']['advanced'] / b['best']['push']:.2f}, "
                   f"median run {statistics.median(ratios):.2f}")
     if args.json:
-        Path(args.json).write_text(json.dumps({"machine": {"cpu": cpu_model(), "cores": os.cpu_count(),
-                                                           "python": platform.python_version(),
-                                                           "time": time.strftime("%Y-%m-%d %H:%M")},
+        Path(args.json).write_text(json.dumps({"machine": machine_record(),
                                                "results": {str(k): v for k, v in results.items()}}, indent=2))
     return 0
 

@@ -45,7 +45,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "bench"))
 sys.path.insert(0, str(ROOT))
 
-from lockstep import cpu_model, graph_file, spec_for, stolen, stolen_range  # noqa: E402
+from lockstep import cpu_model, graph_file, machine_record, spec_for, stolen, stolen_range  # noqa: E402
 
 from coordinator.steal import cpu_time, stolen_since  # noqa: E402
 from formation.analysis import analyse  # noqa: E402
@@ -290,10 +290,7 @@ def main() -> int:
               f"{med['runqueue_wait_ms_per_tick']:.2f}; runnable {mean:.1f} / {peak}; this watcher "
               f"{med['watch_cpu_ms_per_tick']:.2f}; stolen {stolen(med['steal'])}")
     if args.json:
-        Path(args.json).write_text(json.dumps({"machine": {"cpu": cpu_model(), "cores": os.cpu_count(),
-                                                           "python": platform.python_version(),
-                                                           "time": time.strftime("%Y-%m-%d %H:%M")},
-                                               "results": results}, indent=2))
+        Path(args.json).write_text(json.dumps({"machine": machine_record(), "results": results}, indent=2))
     return 0
 
 
