@@ -28,12 +28,13 @@ run through ``PR_SET_PDEATHSIG``.
 
 What a process keeps by design grows too: the coordinator holds the whole trajectory in memory
 (``ticks x (n d + 1)`` float64, 29 MB for 10 agents and 30 minutes), and the agents and the
-coordinator keep the first ``MAX_SAMPLES`` timing samples of each statistic (``protocol/samples.py``:
-at most 0.8 MB each, 2.4 MB for an agent). The table prints the trajectory's share of the
-coordinator's growth beside it, and the check counts the growth beyond it. The recorder's growth
-is reported, not checked: it is inside the Rerun SDK (0.41), which keeps memory for the rows it
-wrote to the file and does not return it (the open upstream issue rerun-io/rerun#12623; a
-minimal script with one ``RecordingStream.save()`` and ``send_columns`` reproduces it).
+coordinator keep at most ``MAX_SAMPLES`` timing samples of each statistic, a uniform sample of
+the whole run (``protocol/samples.py``: at most 0.8 MB each, 2.4 MB for an agent). The table
+prints the trajectory's share of the coordinator's growth beside it, and the check counts the
+growth beyond it. The recorder's growth is reported, not checked: it is inside the Rerun SDK
+(0.41), which keeps memory for the rows it wrote to the file and does not return it (the open
+upstream issue rerun-io/rerun#12623; a minimal script with one ``RecordingStream.save()`` and
+``send_columns`` reproduces it).
 ``--strict`` checks the whole growth of every process.
 """
 

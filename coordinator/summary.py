@@ -8,36 +8,29 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-import numpy as np
-
 from formation.metrics import summarise
 from protocol.codec import Report
+from protocol.samples import Samples, quantile
 
 if TYPE_CHECKING:
     from formation.analysis import Analysis
     from protocol.coordinator import CoordinatorCore
 
 
-def percentiles(values: Sequence[float]) -> dict[str, float | int | None]:
-    """``{"median", "p99", "max", "count"}`` of ``values`` (None entries when empty), same unit."""
-    if not values:
+def percentiles(*series: Samples) -> dict[str, float | int | None]:
+    """``{"median", "p99", "max", "count"}`` of the values of ``series`` pooled (None entries when
+    there are none), same unit: ``count`` and ``max`` over every value given, the percentiles over
+    the kept ones (:func:`protocol.samples.quantile`)."""
+    count = sum(s.seen for s in series)
+    if not count:
         return {"median": None, "p99": None, "max": None, "count": 0}
-    a = np.asarray(values, dtype=np.float64)
-    return {"median": float(np.median(a)), "p99": float(np.percentile(a, 99)), "max": float(a.max()),
-            "count": int(a.size)}
+    return {"median": quantile(series, 50), "p99": quantile(series, 99), "max": max(s.peak for s in series),
+            "count": count}
 
 
 def agent_key(agent_id: int) -> str:
     """Name of an agent process in per-process tables (``"agent-3"``)."""
     return f"agent-{agent_id}"
-
-
-def report_lists(report: Report, name: str) -> list[float]:
-    """A list of numbers from a report's stats (empty if absent or malformed)."""
-    value = report.stats.get(name)
-    if not isinstance(value, list):
-        return []
-    return [float(x) for x in value]
 
 
 def process_table(ids: Sequence[int], reports: dict[int, Report], me: dict[str, Any]) -> dict[str, Any]:
@@ -53,8 +46,8 @@ def _fraction(part: int, whole: int) -> float | None:
     return part / whole if whole else None
 
 
-def realtime_tables(ids: Sequence[int], reports: dict[int, Report], command_latency_ms: Sequence[float],
-                    coordinator_jitter_ms: Sequence[float], stale_commands: dict[int, int],
+def realtime_tables(ids: Sequence[int], reports: dict[int, Report], command_latency_ms: Samples,
+                    coordinator_jitter_ms: Samples, stale_commands: dict[int, int],
                     integrated: dict[int, int]) -> dict[str, Any]:
     """Real-time statistics: message latency, loop jitter, reading ages, stale and lost per agent.
 
@@ -66,8 +59,8 @@ def realtime_tables(ids: Sequence[int], reports: dict[int, Report], command_late
     agent's sampling instant (or emulated loss dropped it); its age is the time from the
     neighbour's put to the sampling instant (``delay.steps`` periods are part of it by design).
     """
-    truth_all: list[float] = []
-    ages_all: list[float] = []
+    truth_all: list[Samples] = []
+    ages_all: list[Samples] = []
     agents: dict[str, Any] = {}
     stale_total = ticks_total = lost_total = readings_total = 0
     for i in ids:
@@ -77,17 +70,17 @@ def realtime_tables(ids: Sequence[int], reports: dict[int, Report], command_late
         if r is None:
             agents[str(i)] = None
             continue
-        truth = report_lists(r, "truth_latency_ms")
-        ages = report_lists(r, "reading_age_ms")
-        truth_all += truth
-        ages_all += ages
+        truth = Samples.from_report(r.stats, "truth_latency_ms")
+        ages = Samples.from_report(r.stats, "reading_age_ms")
+        truth_all.append(truth)
+        ages_all.append(ages)
         readings = int(r.stats.get("readings", 0) or 0)
         lost_total += r.lost_readings
         readings_total += readings
         agents[str(i)] = {
             "truth_latency_ms": percentiles(truth),
             "reading_age_ms": percentiles(ages),
-            "sample_wait_ms": percentiles(report_lists(r, "sample_wait_ms")),
+            "sample_wait_ms": percentiles(Samples.from_report(r.stats, "sample_wait_ms")),
             "stale_readings": int(r.stats.get("stale", 0) or 0),
             "lost_readings": r.lost_readings,
             "readings": readings,
@@ -96,7 +89,7 @@ def realtime_tables(ids: Sequence[int], reports: dict[int, Report], command_late
             "stale_commands": stale_commands.get(i, 0),
             "stale_command_fraction": _fraction(stale_commands.get(i, 0), integrated.get(i, 0)),
         }
-    lat = percentiles([*truth_all, *command_latency_ms])
+    lat = percentiles(*truth_all, command_latency_ms)
     jit = percentiles(coordinator_jitter_ms)
     return {
         "latency_ms": {"median": lat["median"], "p99": lat["p99"]},
@@ -106,7 +99,7 @@ def realtime_tables(ids: Sequence[int], reports: dict[int, Report], command_late
         "timing": {
             "stale_command_fraction": _fraction(stale_total, ticks_total),
             "lost_reading_fraction": _fraction(lost_total, readings_total),
-            "reading_age_ms": percentiles(ages_all) | {"p90": float(np.percentile(ages_all, 90)) if ages_all else None},
+            "reading_age_ms": percentiles(*ages_all) | {"p90": quantile(ages_all, 90)},
         },
         "agents": agents,
     }

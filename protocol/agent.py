@@ -27,7 +27,6 @@ from __future__ import annotations
 import math
 import os
 import socket
-from array import array
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any, Literal, NamedTuple
@@ -38,7 +37,7 @@ from formation.sensing import Sensor, SensorStreams
 from formation.spec import Mode
 from protocol import codec
 from protocol.outage import ROUTER_OUTAGE_GRACE_S, OutageWatch
-from protocol.samples import new_samples, push
+from protocol.samples import Samples
 from protocol.telemetry import TelemetryBuffer
 
 #: Extra ticks of own and neighbour samples kept beyond ``delay.steps`` (lockstep).
@@ -112,9 +111,9 @@ class AgentStats:
     stale: int = 0  # real time: readings taken from a sample older than wanted
     skipped: int = 0  # real time: ticks whose sampling instant never came (superseded by the next truth)
     readings: int = 0  # readings taken (rounds x neighbours)
-    truth_latency_ms: array[float] = field(default_factory=new_samples)
-    reading_age_ms: array[float] = field(default_factory=new_samples)
-    sample_wait_ms: array[float] = field(default_factory=new_samples)
+    truth_latency_ms: Samples = field(default_factory=Samples)
+    reading_age_ms: Samples = field(default_factory=Samples)
+    sample_wait_ms: Samples = field(default_factory=Samples)
 
 
 class _Inbox:
@@ -264,8 +263,8 @@ class RealtimeRounds:
             arrived.append(True)
             if msg.tick < need:
                 stats.stale += 1
-            push(stats.reading_age_ms, 1e3 * (wall - msg.sent))
-        push(stats.sample_wait_ms, 1e3 * (now - self.opened_at))
+            stats.reading_age_ms.push(1e3 * (wall - msg.sent))
+        stats.sample_wait_ms.push(1e3 * (now - self.opened_at))
         core.act(self.tick, taken, arrived, now)
 
 
@@ -369,7 +368,7 @@ class AgentCore:
             return self._take()
         if rounds.mode == "realtime":
             self.truth_latency_ms = 1e3 * (now + self.wall_offset - msg.sent)
-            push(self.stats.truth_latency_ms, self.truth_latency_ms)
+            self.stats.truth_latency_ms.push(self.truth_latency_ms)
         if msg.lost:
             self._mark_lost(msg.lost)
         self.newest, self.own = k, msg.position
@@ -570,9 +569,8 @@ class AgentCore:
             "refused_queries": s.refused_queries, "stale": s.stale, "overruns": s.skipped, "readings": s.readings,
         }
         if self.mode == "realtime":
-            stats["truth_latency_ms"] = s.truth_latency_ms.tolist()
-            stats["reading_age_ms"] = s.reading_age_ms.tolist()
-            stats["sample_wait_ms"] = s.sample_wait_ms.tolist()
+            for name in ("truth_latency_ms", "reading_age_ms", "sample_wait_ms"):
+                stats |= getattr(s, name).report(name)
         if self.telemetry is not None:
             stats["telemetry_batches"] = self.telemetry.batches
         report = codec.Report(agent=self.id, pid=os.getpid(), ppid=os.getppid(), host=socket.gethostname(),

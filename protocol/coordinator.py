@@ -31,7 +31,6 @@ from __future__ import annotations
 
 import math
 import signal
-from array import array
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Literal, NamedTuple
@@ -44,7 +43,7 @@ from formation.model import FormationModel
 from formation.spec import Mode
 from protocol import codec
 from protocol.outage import OutageWatch
-from protocol.samples import new_samples, push
+from protocol.samples import Samples
 from protocol.telemetry import WorldBuffer
 
 #: Lockstep: put the truth again to agents whose command is missing after this long (s).
@@ -120,8 +119,8 @@ class CoordinatorStats:
     ignored: int = 0
     resends: int = 0
     stale_commands: dict[int, int] = field(default_factory=dict)
-    command_latency_ms: array[float] = field(default_factory=new_samples)
-    loop_jitter_ms: array[float] = field(default_factory=new_samples)
+    command_latency_ms: Samples = field(default_factory=Samples)
+    loop_jitter_ms: Samples = field(default_factory=Samples)
     last_latency_ms: dict[int, float] = field(default_factory=dict)
     agent_counts: dict[int, tuple[int, int]] = field(default_factory=dict)  # agent -> (stale, lost) readings
 
@@ -272,7 +271,7 @@ class RealtimeTicks:
             core.stats.agent_counts[agent] = (cmd.stale, cmd.lost)
             latency = 1e3 * (now + core.wall_offset - cmd.sent)
             core.stats.last_latency_ms[agent] = latency
-            push(core.stats.command_latency_ms, latency)
+            core.stats.command_latency_ms.push(latency)
         else:
             core.stats.ignored += 1
 
@@ -283,7 +282,7 @@ class RealtimeTicks:
         instant = self.t0 + (core.k + 1) * self.dt
         if now < instant:
             return
-        push(core.stats.loop_jitter_ms, 1e3 * (now - instant))
+        core.stats.loop_jitter_ms.push(1e3 * (now - instant))
         k, stale = core.k, core.stats.stale_commands
         for r, agent in enumerate(core.ids):
             if not core.frozen[r] and self.cmd_tick[r] < k:

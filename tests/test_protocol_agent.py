@@ -202,7 +202,7 @@ def test_realtime_samples_at_the_instant_with_held_and_stale_readings() -> None:
     for slot, j in ((s2, 2), (s3, 3), (s4, 4)):
         outs += core.on_position(slot, position(j, 0, p[j - 1], sent=1000.0), 0.0005)
     assert len(published(outs, "command")) == 1
-    assert list(core.stats.truth_latency_ms) == [pytest.approx(2.0)]
+    assert list(core.stats.truth_latency_ms.values) == [pytest.approx(2.0)]
     # tick 1: 2 is fresh; 3 and 4 only have tick 0, already used: nothing new, so lost (held)
     outs = core.on_truth(truth(model, 1, p[0], "realtime", sent=1000.01), 0.01)  # (wall = 1000 + monotonic)
     outs += core.on_position(s2, position(2, 1, p[1], sent=1000.0105), 0.0105)
@@ -227,7 +227,7 @@ def test_realtime_samples_at_the_instant_with_held_and_stale_readings() -> None:
     # reading ages: sampling instant minus the sample's send time (ms)
     instant = 0.02 + SAMPLE_WITHIN * dt
     expected = [1e3 * (instant - 0.0205), 1e3 * (instant - 0.0205), 1e3 * (instant - 0.011)]
-    assert list(core.stats.reading_age_ms[-3:]) == pytest.approx(expected, abs=1e-6)
+    assert list(core.stats.reading_age_ms.values[-3:]) == pytest.approx(expected, abs=1e-6)
 
 
 def test_realtime_sampling_instant_counts_from_the_truths_arrival_whatever_its_stamp() -> None:
@@ -237,7 +237,7 @@ def test_realtime_sampling_instant_counts_from_the_truths_arrival_whatever_its_s
         core = core_of(model)  # wall = 1000 + monotonic
         core.on_truth(truth(model, 0, model.positions0[0], "realtime", sent=1000.0 + 0.3 - late_s), 0.3)
         assert core.next_deadline() == pytest.approx(0.3 + window), late_s  # half a period after it arrived
-        assert list(core.stats.truth_latency_ms) == [pytest.approx(1e3 * late_s)]  # (the stamp measures latency)
+        assert list(core.stats.truth_latency_ms.values) == [pytest.approx(1e3 * late_s)]  # (the stamp measures latency)
 
 
 def test_realtime_truth_that_arrives_before_the_instant_supersedes_the_round() -> None:
