@@ -133,6 +133,24 @@ def machine_record() -> dict[str, Any]:
             "time": time.strftime("%Y-%m-%d %H:%M")}
 
 
+def int_list(parser: argparse.ArgumentParser, flag: str, text: str, low: int) -> list[int]:
+    """``text`` as comma-separated integers of at least ``low``; else a one-line error naming ``flag``
+    (``parser.error``: usage, the message, exit 2)."""
+    try:
+        values = [int(x) for x in text.split(",")]
+    except ValueError:
+        values = []
+    if not values or min(values) < low:
+        parser.error(f"{flag}: expected comma-separated integers >= {low}, got {text!r}")
+    return values
+
+
+def positive(parser: argparse.ArgumentParser, flag: str, value: float, low: float = 0.0) -> None:
+    """A one-line error (exit 2) unless ``value`` > ``low``."""
+    if not value > low:
+        parser.error(f"{flag}: expected a number > {low:g}, got {value:g}")
+
+
 def stolen(fraction: float | None) -> str:
     """A share of CPU time stolen (:func:`coordinator.steal.stolen_since`) as a percentage, or "n/a"
     where ``/proc/stat`` could not be read (not 0: unknown is not none)."""
@@ -160,7 +178,9 @@ def main() -> int:
                         help="also the push pattern on zenoh.ext's AdvancedPublisher/AdvancedSubscriber")
     parser.add_argument("--json", metavar="FILE", help="also write the results as JSON")
     args = parser.parse_args()
-    sizes = [int(x) for x in args.agents.split(",")]
+    sizes = int_list(parser, "--agents", args.agents, 3)  # (the strip has at least 3 agents)
+    positive(parser, "--repeat", args.repeat)
+    positive(parser, "--scale", args.scale)
     kinds = ["reference", "emulator", "push"] + ([] if args.no_query else ["query"])
     kinds += ["advanced"] if args.advanced else []
     results: dict[int, dict[str, Any]] = {}

@@ -45,7 +45,16 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "bench"))
 sys.path.insert(0, str(ROOT))
 
-from lockstep import cpu_model, graph_file, machine_record, spec_for, stolen, stolen_range  # noqa: E402
+from lockstep import (  # noqa: E402
+    cpu_model,
+    graph_file,
+    int_list,
+    machine_record,
+    positive,
+    spec_for,
+    stolen,
+    stolen_range,
+)
 
 from coordinator.steal import cpu_time, stolen_since  # noqa: E402
 from formation.analysis import analyse  # noqa: E402
@@ -224,16 +233,20 @@ def main() -> int:
     parser.add_argument("--hogs", default="0,2", help="loads to run under: busy-looping processes beside the run")
     parser.add_argument("--json", metavar="FILE")
     args = parser.parse_args()
+    sizes = int_list(parser, "--agents", args.agents, 3)  # (the strip has at least 3 agents)
+    loads = int_list(parser, "--hogs", args.hogs, 0)
+    positive(parser, "--repeat", args.repeat)
+    positive(parser, "--seconds", args.seconds, DT)
     ticks = round(args.seconds / DT)
     results: dict[str, Any] = {}
     with tempfile.TemporaryDirectory(prefix="bench-realtime-") as tmp_dir:
         tmp = Path(tmp_dir)
-        for n in (int(x) for x in args.agents.split(",")):
+        for n in sizes:
             spec = spec_for(n, ticks, tmp)
             graph = graph_file(spec)
             model = compile_model(load_spec(spec))
             ref_error = float(target_errors(model, analyse(model.spec).target, simulate(model).p[-1:])[0])
-            for load in (int(x) for x in args.hogs.split(",")):
+            for load in loads:
                 runs: list[dict[str, Any]] = []
                 for r in range(args.repeat):
                     busy = hogs(load)
@@ -283,6 +296,10 @@ def main() -> int:
         med = sorted(runs, key=lambda x: x["emulator"]["stale"])[len(runs) // 2]["emulator"]
         cpu = ", ".join(f"{r} {v:.2f} ({v / med['processes'][r]:.2f})"
                         for r, v in sorted(med["cpu_ms_per_tick"].items()))
+        if not cpu:  # each process is read every 0.5 s: its middle half held fewer than two readings
+            print(f"{entry['agents']:>6} agents, {entry['hogs']} hogs: cpu n/a (the run is too short for two "
+                  f"readings of each process in its middle half; --seconds 5 or more); stolen {stolen(med['steal'])}")
+            continue
         mean, peak = med["procs_running"]
         total = sum(med["cpu_ms_per_tick"].values())
         print(f"{entry['agents']:>6} agents, {entry['hogs']} hogs: cpu {cpu} (sum {total:.2f} of "

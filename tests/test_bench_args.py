@@ -1,0 +1,36 @@
+"""The benchmark scripts refuse bad arguments with one line naming the flag, exit 2, before they run.
+
+Each case is the real script in its own process; none of them gets as far as starting a run
+(no router, no agent), so each takes the time of its imports.
+"""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import pytest
+
+from tests.conftest import ROOT
+
+CASES = [
+    ("lockstep.py", ["--agents", "4,x"], "--agents: expected comma-separated integers >= 3, got '4,x'"),
+    ("lockstep.py", ["--agents", "2"], "--agents: expected comma-separated integers >= 3, got '2'"),
+    ("lockstep.py", ["--repeat", "0"], "--repeat: expected a number > 0, got 0"),
+    ("lockstep.py", ["--scale", "-1"], "--scale: expected a number > 0, got -1"),
+    ("realtime.py", ["--seconds", "0"], "--seconds: expected a number > 0.01, got 0"),
+    ("realtime.py", ["--hogs", "0,-2"], "--hogs: expected comma-separated integers >= 0, got '0,-2'"),
+    ("realtime.py", ["--agents", ""], "--agents: expected comma-separated integers >= 3, got ''"),
+    ("tick_work.py", ["--agents", "2"], "--agents"),
+]
+
+
+@pytest.mark.parametrize(("script", "args", "message"), CASES, ids=[f"{s}{' '.join(a)}" for s, a, _ in CASES])
+def test_a_bad_argument_is_one_line_and_exit_2(script: str, args: list[str], message: str) -> None:
+    done = subprocess.run([sys.executable, str(ROOT / "bench" / script), *args], capture_output=True, text=True,
+                          timeout=120, check=False)  # (imports only: seconds; generous for a loaded machine)
+    assert done.returncode == 2, done.stderr
+    assert done.stdout == ""
+    last = done.stderr.strip().splitlines()[-1]  # (argparse prints the usage line first)
+    assert last.startswith(f"{script}: error: ") and message in last, done.stderr
+    assert "Traceback" not in done.stderr
