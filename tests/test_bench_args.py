@@ -32,5 +32,6 @@ def test_a_bad_argument_is_one_line_and_exit_2(script: str, args: list[str], mes
     assert done.returncode == 2, done.stderr
     assert done.stdout == ""
     last = done.stderr.strip().splitlines()[-1]  # (argparse prints the usage line first)
-    assert last.startswith(f"{script}: error: ") and message in last, done.stderr
+    assert last.startswith(f"{script}: error: "), done.stderr
+    assert message in last, done.stderr
     assert "Traceback" not in done.stderr
