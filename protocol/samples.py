@@ -89,8 +89,8 @@ def quantile(series: Sequence[Samples], q: float) -> float | None:
 
     While every series kept all its values this is ``numpy.percentile`` of them (linear
     interpolation); otherwise each kept value weighs ``seen / len(values)`` of its series, and the
-    percentile is that of the weighted values (``method="inverted_cdf"``, the smallest value whose
-    cumulative weight reaches ``q`` %).
+    percentile is that of the weighted values: the smallest value whose cumulative weight reaches
+    ``q`` % of the whole (numpy's ``method="inverted_cdf"`` with ``weights``).
     """
     kept = [s for s in series if len(s.values)]
     if not kept:
@@ -99,4 +99,7 @@ def quantile(series: Sequence[Samples], q: float) -> float | None:
     if all(s.seen == len(s.values) for s in kept):
         return float(np.percentile(a, q))
     w = np.concatenate([np.full(len(s.values), s.seen / len(s.values)) for s in kept])
-    return float(np.percentile(a, q, weights=w, method="inverted_cdf"))
+    order = np.argsort(a, kind="stable")  # (by hand: numpy's percentile takes weights from 2.0 on only)
+    cumulative = np.cumsum(w[order])
+    at = int(np.searchsorted(cumulative, q / 100.0 * cumulative[-1], side="left"))
+    return float(a[order][min(at, len(a) - 1)])

@@ -65,6 +65,21 @@ def test_pooled_series_weigh_each_kept_value_by_the_share_of_the_run_it_stands_f
     assert (pooled["median"], pooled["max"], pooled["count"]) == (1.0, 2.0, 10_000)
 
 
+@pytest.mark.skipif(int(np.__version__.split(".")[0]) < 2, reason="numpy's percentile takes weights from 2.0 on")
+def test_the_weighted_percentile_is_numpys_inverted_cdf_with_weights() -> None:
+    # an independent computation of the same definition, on random pools of overflowing series
+    rng = np.random.default_rng(1)
+    for _ in range(100):
+        sizes = rng.integers(2, 200, size=int(rng.integers(1, 4)))
+        series = [filled([float(x) for x in rng.exponential(size=int(n)).round(2)], cap=int(rng.integers(1, n)),
+                         seed=j) for j, n in enumerate(sizes)]  # (each overflows its cap)
+        a = np.concatenate([np.frombuffer(s.values) for s in series])
+        w = np.concatenate([np.full(len(s.values), s.seen / len(s.values)) for s in series])
+        for q in (0.0, 1.0, 50.0, 90.0, 99.0, 100.0, float(rng.uniform(0, 100))):
+            expected = float(np.percentile(a, q, weights=w, method="inverted_cdf"))
+            assert quantile(series, q) == expected
+
+
 def test_empty_series_give_none() -> None:
     assert quantile([], 50) is None
     assert quantile([Samples()], 50) is None
