@@ -10,22 +10,28 @@ from typing import TYPE_CHECKING, Any
 
 from formation.metrics import summarise
 from protocol.codec import Report
-from protocol.samples import Samples, quantile
+from protocol.samples import Samples, quantiles
 
 if TYPE_CHECKING:
     from formation.analysis import Analysis
     from protocol.coordinator import CoordinatorCore
 
 
-def percentiles(*series: Samples) -> dict[str, float | int | None]:
+def percentiles(*series: Samples, also: Sequence[float] = ()) -> dict[str, float | int | None]:
     """``{"median", "p99", "max", "count"}`` of the values of ``series`` pooled (None entries when
-    there are none), same unit: ``count`` and ``max`` over every value given, the percentiles over
-    the kept ones (:func:`protocol.samples.quantile`)."""
+    there are none), same unit, and a ``"p<q>"`` entry for each percentile ``q`` in ``also``:
+    ``count`` and ``max`` over every value given, the percentiles over the kept ones
+    (:func:`protocol.samples.quantiles`, all of them from one pass over the pool)."""
     count = sum(s.seen for s in series)
-    if not count:
-        return {"median": None, "p99": None, "max": None, "count": 0}
-    return {"median": quantile(series, 50), "p99": quantile(series, 99), "max": max(s.peak for s in series),
-            "count": count}
+    found = quantiles(series, (50, 99, *also))
+    table: dict[str, float | int | None]
+    if found is None:
+        table = {"median": None, "p99": None, "max": None, "count": 0}
+        table.update((f"p{q:g}", None) for q in also)
+    else:
+        table = {"median": found[0], "p99": found[1], "max": max(s.peak for s in series), "count": count}
+        table.update((f"p{q:g}", x) for q, x in zip(also, found[2:], strict=True))
+    return table
 
 
 def agent_key(agent_id: int) -> str:
@@ -99,7 +105,7 @@ def realtime_tables(ids: Sequence[int], reports: dict[int, Report], command_late
         "timing": {
             "stale_command_fraction": _fraction(stale_total, ticks_total),
             "lost_reading_fraction": _fraction(lost_total, readings_total),
-            "reading_age_ms": percentiles(*ages_all) | {"p90": quantile(ages_all, 90)},
+            "reading_age_ms": percentiles(*ages_all, also=(90,)),
         },
         "agents": agents,
     }

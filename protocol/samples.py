@@ -11,7 +11,7 @@ Earlier builds kept the *first* :data:`MAX_SAMPLES` values: the coordinator's co
 of a 20-agent real-time run at dt = 0.01 s (20 a tick) then described its first 50 s only.
 Below the cap nothing changes: every value is kept, in order, and the percentiles are those of
 all of them. Above it, each kept value stands for ``seen / len(values)`` of the run's values;
-:func:`quantile` weighs them so when it pools series of different lengths (every agent's truth
+:func:`quantiles` weighs them so when it pools series of different lengths (every agent's truth
 latencies with the coordinator's command latencies).
 
 On the wire (an agent's end-of-run report, ``docs/protocol.md``) a series ``name`` is three
@@ -71,7 +71,7 @@ class Samples:
         """The series ``name`` of a report's statistics (empty if absent or malformed; a report
         without ``name_seen`` and ``name_max`` holds every value)."""
         values, seen, peak = stats.get(name), stats.get(f"{name}_seen"), stats.get(f"{name}_max")
-        out = cls(cap=max(1, len(values)) if isinstance(values, list) else 1)
+        out = cls()
         if not isinstance(values, list) or not values:
             return out
         out.values = array("d", (float(x) for x in values))
@@ -84,11 +84,12 @@ class Samples:
         return out
 
 
-def quantile(series: Sequence[Samples], q: float) -> float | None:
-    """The ``q``-th percentile (0..100) of the values of every series pooled, None if there are none.
+def quantiles(series: Sequence[Samples], qs: Sequence[float]) -> list[float] | None:
+    """The ``qs``-th percentiles (0..100) of the values of every series pooled, None if there are none
+    (the pool is gathered, and sorted when weighted, once for all of ``qs``).
 
-    While every series kept all its values this is ``numpy.percentile`` of them (linear
-    interpolation); otherwise each kept value weighs ``seen / len(values)`` of its series, and the
+    While every series kept all its values these are ``numpy.percentile`` of them (linear
+    interpolation); otherwise each kept value weighs ``seen / len(values)`` of its series, and a
     percentile is that of the weighted values: the smallest value whose cumulative weight reaches
     ``q`` % of the whole (numpy's ``method="inverted_cdf"`` with ``weights``).
     """
@@ -97,9 +98,15 @@ def quantile(series: Sequence[Samples], q: float) -> float | None:
         return None
     a = np.concatenate([np.frombuffer(s.values, dtype=np.float64) for s in kept])
     if all(s.seen == len(s.values) for s in kept):
-        return float(np.percentile(a, q))
+        return [float(x) for x in np.percentile(a, list(qs))]
     w = np.concatenate([np.full(len(s.values), s.seen / len(s.values)) for s in kept])
     order = np.argsort(a, kind="stable")  # (by hand: numpy's percentile takes weights from 2.0 on only)
-    cumulative = np.cumsum(w[order])
-    at = int(np.searchsorted(cumulative, q / 100.0 * cumulative[-1], side="left"))
-    return float(a[order][min(at, len(a) - 1)])
+    ranked, cumulative = a[order], np.cumsum(w[order])
+    at = np.searchsorted(cumulative, np.asarray(qs, dtype=np.float64) / 100.0 * cumulative[-1], side="left")
+    return [float(ranked[min(int(i), len(a) - 1)]) for i in at]
+
+
+def quantile(series: Sequence[Samples], q: float) -> float | None:
+    """The ``q``-th percentile of the pooled series (:func:`quantiles` of one ``q``)."""
+    found = quantiles(series, (q,))
+    return None if found is None else found[0]

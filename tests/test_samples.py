@@ -7,7 +7,7 @@ import pytest
 
 from coordinator.summary import percentiles
 from protocol import codec
-from protocol.samples import Samples, quantile
+from protocol.samples import Samples, quantile, quantiles
 
 
 def filled(values: list[float], cap: int = 100_000, seed: int = 0) -> Samples:
@@ -27,6 +27,7 @@ def test_below_the_cap_every_value_is_kept_in_order() -> None:
         assert quantile([s], q) == pytest.approx(float(np.percentile(values, q)))
     assert percentiles(s) == {"median": 3.5, "p99": pytest.approx(float(np.percentile(values, 99))), "max": 9.0,
                               "count": 8}
+    assert percentiles(s, also=(90,))["p90"] == pytest.approx(float(np.percentile(values, 90)))
 
 
 def test_above_the_cap_the_kept_values_are_a_uniform_sample_of_the_whole_run() -> None:
@@ -75,15 +76,17 @@ def test_the_weighted_percentile_is_numpys_inverted_cdf_with_weights() -> None:
                          seed=j) for j, n in enumerate(sizes)]  # (each overflows its cap)
         a = np.concatenate([np.frombuffer(s.values) for s in series])
         w = np.concatenate([np.full(len(s.values), s.seen / len(s.values)) for s in series])
-        for q in (0.0, 1.0, 50.0, 90.0, 99.0, 100.0, float(rng.uniform(0, 100))):
-            expected = float(np.percentile(a, q, weights=w, method="inverted_cdf"))
-            assert quantile(series, q) == expected
+        qs = (0.0, 1.0, 50.0, 90.0, 99.0, 100.0, float(rng.uniform(0, 100)))
+        expected = [float(np.percentile(a, q, weights=w, method="inverted_cdf")) for q in qs]
+        assert [quantile(series, q) for q in qs] == expected
+        assert quantiles(series, qs) == expected  # (all at once, from one sort)
 
 
 def test_empty_series_give_none() -> None:
     assert quantile([], 50) is None
     assert quantile([Samples()], 50) is None
     assert percentiles(Samples(), Samples()) == {"median": None, "p99": None, "max": None, "count": 0}
+    assert percentiles(Samples(), also=(90,))["p90"] is None
 
 
 def test_a_series_travels_in_the_report_and_comes_back_the_same() -> None:
