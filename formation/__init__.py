@@ -21,6 +21,10 @@ from __future__ import annotations
 
 from typing import Any
 
+from formation.native import package_path as _package_path
+
+__path__ = _package_path(__name__, __path__)  # the compiled overlay first, when built from these sources
+
 __version__ = "0.1.0"
 
 _API = {

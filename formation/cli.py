@@ -46,11 +46,17 @@ def build_parser() -> argparse.ArgumentParser:
     dynamics_commands.register(sub)
     for register in command_registrars():
         register(sub)
+    commands.register_native(sub)
     return parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``formation`` script; returns the exit code."""
+    from formation import native
+
+    if native.status().error:  # a bad FORMATION_NATIVE (e.g. 1 with no usable build): nothing runs
+        print(f"formation: error: {native.status().detail}", file=sys.stderr)
+        return 2
     parser = build_parser()
     args = parser.parse_args(argv)
     try:

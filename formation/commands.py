@@ -11,7 +11,7 @@ from typing import Any
 import numpy as np
 
 from formation.analysis import load_checked_spec
-from formation.errors import UsageError
+from formation.errors import RunError, UsageError
 from formation.outputs import prepare_out_dir, write_spec_copy, write_summary, write_trajectory
 
 
@@ -36,6 +36,32 @@ def register(sub: Any) -> None:
                         "silently missing recording)")
     p.add_argument("--quiet", action="store_true", help="no progress bar and no summary table")
     p.set_defaults(handler=cmd_simulate)
+
+
+def register_native(sub: Any) -> None:
+    """``formation native`` (registered last: a maintenance command, after the adapters' ones)."""
+    p = sub.add_parser("native", help="whether the compiled hot path is in use, or build it (mypyc)",
+                       description="status: say whether this process would run the per-tick modules compiled "
+                                   "with mypyc or as pure Python, and why. build: compile them from the current "
+                                   "sources (install.sh does this; needs mypy, a C compiler and the Python "
+                                   "headers). FORMATION_NATIVE=0 turns the compiled modules off, 1 requires them.")
+    p.add_argument("action", nargs="?", choices=["status", "build"], default="status",
+                   help="status (default) or build")
+    p.set_defaults(handler=cmd_native)
+
+
+def cmd_native(args: argparse.Namespace) -> int:
+    from formation import native
+
+    if args.action == "build":
+        try:
+            state = native.build()
+        except RuntimeError as error:
+            raise RunError(str(error)) from None
+    else:
+        state = native.status()
+    print(f"{'compiled' if state.active else 'pure Python'} ({state.reason}): {state.detail}")
+    return 0
 
 
 def cmd_check(args: argparse.Namespace) -> int:
