@@ -8,7 +8,8 @@ checks), :mod:`sensing` (the emulated sensor), :mod:`kinematics` (the single int
 :mod:`dynamics` (the robot models' interface and registry), :mod:`robots` (the shipped models: single
 integrator, unicycle, double integrator), :mod:`reference`
 (reference simulator), :mod:`metrics`, :mod:`analysis`, :mod:`outputs`, :mod:`api` (the public
-API below). None of them imports zenoh or rerun.
+API below), :mod:`native` (the per-tick modules compiled with mypyc, used when built from these
+sources). None of them imports zenoh or rerun.
 
 The public API (imported on first use, so ``import formation`` stays cheap)::
 

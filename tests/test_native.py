@@ -5,6 +5,8 @@ The overlay tests copy the packages (and the overlay ``install.sh`` built) into 
 and import from there in a fresh interpreter, so the real tree is never edited. The run test
 starts ``formation run`` twice, pure (``FORMATION_NATIVE=0``) and compiled (``=1``: every process
 started through the CLI refuses to run without the overlay), and compares both with the reference.
+A build of a copy whose compiled module no longer type-checks must fail with one line, and leave
+no overlay behind.
 """
 
 from __future__ import annotations
@@ -134,3 +136,19 @@ def test_pure_and_compiled_runs_equal_the_reference_bit_for_bit(tmp_path: Path) 
         s = summary(out)
         assert s["native"] is (setting == "1")
         assert sum(s["lost_readings"].values()) == int(ref.lost.sum()) > 0
+
+
+@pytest.mark.slow
+def test_a_failed_build_says_why_in_one_line_and_leaves_no_overlay(tmp_path: Path) -> None:
+    root = _tree(tmp_path, with_overlay=False)
+    samples = root / "protocol" / "samples.py"  # a compiled module that no longer type-checks
+    samples.write_text(samples.read_text() + '\nBROKEN: int = "not an int"\n')
+    code = "import sys; from formation.cli import main; sys.exit(main(['native', 'build']))"
+    done = subprocess.run([sys.executable, "-c", code], cwd=root, capture_output=True, text=True, timeout=300,
+                          env={**os.environ, "PYTHONPATH": str(root)})
+    assert done.returncode == 4
+    lines = done.stderr.splitlines()
+    assert len(lines) == 1
+    assert lines[0].startswith("formation: error: the mypyc build failed (exit 1): ")
+    assert "protocol/samples.py" in lines[0]
+    assert not (root / "build").exists()
