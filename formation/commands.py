@@ -60,8 +60,9 @@ def cmd_native(args: argparse.Namespace) -> int:
             raise RunError(str(error)) from None
     else:
         state = native.status()
-    print(f"{'compiled' if state.active else 'pure Python'} ({state.reason}): {state.detail}")
-    return 0
+    print(f"{'compiled' if state.active else 'pure Python'} ({state.reason}): {state.detail}",
+          file=sys.stderr if state.error else sys.stdout)
+    return 2 if state.error else 0
 
 
 def cmd_check(args: argparse.Namespace) -> int:

@@ -101,14 +101,16 @@ def test_a_fresh_overlay_is_used_and_an_edit_turns_it_off(tmp_path: Path) -> Non
 ])
 def test_a_bad_or_unmet_setting_stops_the_cli_with_one_line(tmp_path: Path, value: str, expected: str) -> None:
     root = _tree(tmp_path, with_overlay=False)  # (no overlay: FORMATION_NATIVE=1 cannot be met)
-    code = "import sys; from formation.cli import main; sys.exit(main(['native']))"
-    done = subprocess.run([sys.executable, "-c", code], cwd=root, capture_output=True, text=True, timeout=60,
-                          env={**os.environ, "PYTHONPATH": str(root), native.ENV: value})
-    assert done.returncode == 2
-    assert done.stdout == ""
-    lines = done.stderr.splitlines()
-    assert len(lines) == 1
-    assert lines[0].startswith(f"formation: error: {expected}")
+    code = "import sys; from formation.cli import main; sys.exit(main(sys.argv[1:]))"
+    for command, prefix in ((["check", "specs/none.toml"], "formation: error: "), (["native"], "")):
+        done = subprocess.run([sys.executable, "-c", code, *command], cwd=root, capture_output=True, text=True,
+                              timeout=60, env={**os.environ, "PYTHONPATH": str(root), native.ENV: value})
+        assert done.returncode == 2
+        assert done.stdout == ""
+        lines = done.stderr.splitlines()
+        assert len(lines) == 1
+        assert lines[0].startswith(f"{prefix}{expected}" if prefix else "pure Python (")
+        assert expected in lines[0]
 
 
 def test_native_status_command_says_which(tmp_path: Path) -> None:
