@@ -128,7 +128,7 @@ def package_path(package: str, path: list[str]) -> list[str]:
     return [str(OVERLAY / package), *path]
 
 
-def build(quiet: bool = False) -> Status:
+def build() -> Status:
     """Compile :data:`MODULES` from a copy of the sources into :data:`OVERLAY` (replacing it).
 
     Needs mypy (mypyc), setuptools, a C compiler and the Python headers. Raises
@@ -144,7 +144,8 @@ def build(quiet: bool = False) -> Status:
             shutil.copytree(ROOT / package, work / package, ignore=shutil.ignore_patterns("__pycache__", "*.so"))
         sources = [m.replace(".", "/") + ".py" for m in MODULES]
         (work / "mypy.ini").write_text(
-            "[mypy]\npython_version = 3.11\nignore_missing_imports = True\nfollow_imports = silent\n")
+            f"[mypy]\npython_version = {sys.version_info[0]}.{sys.version_info[1]}\nignore_missing_imports = True\n"
+            "follow_imports = silent\n")
         (work / "setup.py").write_text(
             "from setuptools import setup\nfrom mypyc.build import mypycify\n"
             f"setup(name={GROUP!r}, ext_modules=mypycify(['--config-file', 'mypy.ini', *{sources!r}], "
@@ -164,6 +165,4 @@ def build(quiet: bool = False) -> Status:
         manifest = {"fingerprint": fingerprint(work), "interpreter": _interpreter(), "modules": list(MODULES)}
         (staging / MANIFEST).write_text(json.dumps(manifest, indent=2) + "\n")
         os.replace(staging, OVERLAY)  # (the manifest comes with the extensions, in one rename)
-    if not quiet:
-        print(f"formation.native: built {len(MODULES)} modules into {OVERLAY}")
     return _probe()
