@@ -15,10 +15,6 @@ PY
 .venv/bin/python -m pip install --quiet --upgrade pip
 .venv/bin/python -m pip install --quiet -e ".[dev]"
 .venv/bin/rerun analytics disable >/dev/null
-# The per-tick modules compiled with mypyc (formation/native.py; about 40 s). Without a C compiler
-# the emulator runs them as pure Python, with the same results, slower.
-.venv/bin/formation native build >/dev/null \
-  || echo "install.sh: the compiled hot path was not built; the emulator runs as pure Python (formation native status)" >&2
 if [ "${1:-}" = "--browser" ]; then
   if command -v apt-get >/dev/null 2>&1 && [ "$(id -u)" = 0 ]; then
     if ! command -v chromium >/dev/null 2>&1; then
@@ -30,4 +26,4 @@ if [ "${1:-}" = "--browser" ]; then
   fi
   .venv/bin/python -m pip install --quiet playwright
 fi
-echo "installed: .venv/bin/formation ($(.venv/bin/formation --help >/dev/null && echo ok); $(.venv/bin/formation native))"
+echo "installed: .venv/bin/formation ($(.venv/bin/formation --help >/dev/null && echo ok); $(.venv/bin/formation info | head -1))"

@@ -58,14 +58,14 @@ sys.path.insert(0, str(ROOT))
 from realtime import Watch, descendants  # noqa: E402
 from soak import sigterm_as_interrupt, stop_run  # noqa: E402
 
-from coordinator.launcher import new_run_id, router_port  # noqa: E402
-from formation.children import die_with_parent  # noqa: E402
+from coordinator.launcher import new_run_id  # noqa: E402
 from formation.errors import SpecError  # noqa: E402
 from formation.outputs import atomic_write_bytes  # noqa: E402
 from formation.spec import load_spec  # noqa: E402
 from tests.flood_support import Flood, FloodReport  # noqa: E402
 from tests.tomlwriter import dumps  # noqa: E402
 from transport.keys import KeySpace  # noqa: E402
+from transport.processes import die_with_parent, router_port  # noqa: E402
 
 KINDS = ("quiet", "flood", "secure")
 #: Longest wait for a run's tick 0 (s): it only bounds a run that never starts.

@@ -3,7 +3,7 @@
 
 Usage::
 
-    python bench/lockstep.py [--agents 4,10,20] [--repeat 3] [--scale 1.0] [--no-query] [--advanced] [--pure]
+    python bench/lockstep.py [--agents 4,10,20] [--repeat 3] [--scale 1.0] [--no-query] [--advanced]
                              [--json FILE]
 
 For every size, in the same run and interleaved (so a change of machine load hits all of them):
@@ -21,9 +21,6 @@ For every size, in the same run and interleaved (so a change of machine load hit
   of 8 samples, miss detection with a heartbeat, publisher detection) and AdvancedSubscriber
   (history of late publishers, recovery): what the emulator would get from Zenoh's own
   history and recovery instead of its own subscriber history and recovery queries.
-* ``pure`` (``--pure``): the emulator again with its compiled per-tick modules off
-  (``FORMATION_NATIVE=0``, :mod:`formation.native`); the ``emulator`` kind runs as installed
-  (compiled after ``install.sh``; the machine line says which, and a run that did otherwise stops).
 
 Specs: 4 agents is the paper's rectangle (``specs/rectangle_2d.toml``, 5 edges); 10, 20 and 100
 agents are triangulated strips (``bench/formations.py``, minimally rigid, 2n - 3 edges). The
@@ -60,7 +57,6 @@ sys.path.insert(0, str(ROOT))
 from formations import strip_spec  # noqa: E402
 
 from coordinator.steal import cpu_time, stolen_since  # noqa: E402
-from formation import native  # noqa: E402
 from formation.model import compile_model  # noqa: E402
 from formation.reference import simulate  # noqa: E402
 from formation.spec import load_spec  # noqa: E402
@@ -91,11 +87,10 @@ def reference_ticks_per_s(spec: Path) -> float:
     return traj.ticks / traj.wall_time_s
 
 
-def emulator(spec: Path, out: Path, pure: bool = False) -> dict[str, Any]:
-    """``formation run`` on ``spec``; ``pure``: with the compiled modules off (``FORMATION_NATIVE=0``)."""
-    env = {**os.environ, "FORMATION_NATIVE": "0"} if pure else None
+def emulator(spec: Path, out: Path) -> dict[str, Any]:
+    """``formation run`` on ``spec`` (no recording)."""
     done = subprocess.run([sys.executable, "-m", "formation", "run", str(spec), "--out", str(out), "--no-record",
-                           "--quiet"], capture_output=True, text=True, timeout=1800, check=False, env=env)
+                           "--quiet"], capture_output=True, text=True, timeout=1800, check=False)
     if done.returncode != 0:
         raise RuntimeError(f"formation run failed ({done.returncode}): {done.stderr.strip()[-500:]}")
     data: dict[str, Any] = json.loads((out / "summary.json").read_text())
@@ -183,8 +178,6 @@ def main() -> int:
     parser.add_argument("--no-query", action="store_true", help="skip the query pattern")
     parser.add_argument("--advanced", action="store_true",
                         help="also the push pattern on zenoh.ext's AdvancedPublisher/AdvancedSubscriber")
-    parser.add_argument("--pure", action="store_true",
-                        help="also the emulator as pure Python (FORMATION_NATIVE=0), beside the compiled one")
     parser.add_argument("--json", metavar="FILE", help="also write the results as JSON")
     args = parser.parse_args()
     sizes = int_list(parser, "--agents", args.agents, 3)  # (the strip has at least 3 agents)
@@ -192,8 +185,6 @@ def main() -> int:
     positive(parser, "--scale", args.scale)
     kinds = ["reference", "emulator", "push"] + ([] if args.no_query else ["query"])
     kinds += ["advanced"] if args.advanced else []
-    kinds += ["pure"] if args.pure else []
-    compiled = native.status()
     results: dict[int, dict[str, Any]] = {}
     with tempfile.TemporaryDirectory(prefix="bench-lockstep-") as tmp_dir:
         tmp = Path(tmp_dir)
@@ -210,11 +201,6 @@ def main() -> int:
                 emu = emulator(spec, tmp / f"out_{n}_{r}")
                 run["emulator"] = float(emu["ticks_per_s"])
                 run["startup_s"] = float(emu["startup_s"])
-                if emu.get("native") is not compiled.active:
-                    raise RuntimeError(f"the emulator ran {'compiled' if emu.get('native') else 'pure'}, "
-                                       f"expected {compiled.detail}")
-                if "pure" in kinds:
-                    run["pure"] = float(emulator(spec, tmp / f"pure_{n}_{r}", pure=True)["ticks_per_s"])
                 if "query" in kinds:
                     run["query"] = float(pattern(n, ticks, "channels", graph)["ticks_per_s"])
                 if "advanced" in kinds:
@@ -236,8 +222,7 @@ def main() -> int:
     steals = [x["steal"] for b in results.values() for x in b["runs"]]
     print(f"machine: {cpu_model()}, {platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}, "
           f"load average {os.getloadavg()[0]:.1f} at the end; best of {args.repeat} interleaved runs "
-          f"(median in brackets); CPU time stolen by the hypervisor {stolen_range(steals)}; emulator "
-          f"{'compiled' if compiled.active else 'pure Python'} ({compiled.detail})")
+          f"(median in brackets); CPU time stolen by the hypervisor {stolen_range(steals)}")
     head = f"{'agents':>6} {'ticks':>6} " + " ".join(f"{k:>18}" for k in kinds)
     print(head + f" {'emu/push best':>14} {'emu/push median run':>20} {'agent-ticks/s':>14} {'start-up s':>11}")
     for n, b in results.items():
@@ -247,10 +232,6 @@ def main() -> int:
         if "advanced" in kinds:
             ratios = [x["advanced"] / x["push"] for x in b["runs"]]
             print(f"{'':>6} advanced / plain push: best {b['best']['advanced'] / b['best']['push']:.2f}, "
-                  f"median run {statistics.median(ratios):.2f}")
-        if "pure" in kinds:
-            ratios = [x["pure"] / x["push"] for x in b["runs"]]
-            print(f"{'':>6} pure Python emulator / push: best {b['best']['pure'] / b['best']['push']:.2f}, "
                   f"median run {statistics.median(ratios):.2f}")
     if args.json:
         Path(args.json).write_text(json.dumps({"machine": machine_record(),

@@ -150,9 +150,10 @@ def _run_tls(args: argparse.Namespace) -> Any:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from coordinator.launcher import Launcher, check_port, listening, new_run_id, spawn_live_viewer
+    from coordinator.launcher import Launcher, check_port, new_run_id, spawn_live_viewer
     from formation.analysis import load_checked_spec
     from formation.outputs import prepare_out_dir
+    from transport.processes import listening
     from transport.security import run_neighbours
     from transport.session import check_endpoint, check_lease
 

@@ -21,7 +21,6 @@ from __future__ import annotations
 import contextlib
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -31,8 +30,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from formation.children import die_with_parent
 from formation.errors import RunError, UsageError
+from transport.processes import die_with_parent, free_port, router_port
 from transport.security import RECORDER_USER
 
 #: After the coordinator exits, how long agents get to leave on their own (s; they linger <= 3 s).
@@ -41,63 +40,6 @@ AGENT_EXIT_S = 4.0
 TERM_GRACE_S = 3.0
 #: After an interrupt is forwarded, how long the coordinator gets to write its outputs (s).
 INTERRUPT_GRACE_S = 15.0
-
-
-def free_port(host: str = "127.0.0.1", low: int | None = None, high: int | None = None) -> int:
-    """A TCP port on ``host`` that nobody listens on now (random in ``[low, high]`` if given)."""
-    import random
-
-    for _ in range(200):
-        port = 0 if low is None or high is None else random.randint(low, high)
-        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-            try:
-                s.bind((host, port))
-            except OSError:
-                continue
-            return int(s.getsockname()[1])
-    raise RunError(f"no free TCP port on {host} in [{low}, {high}]")
-
-
-def listening(host: str, port: int) -> bool:
-    """Whether something holds ``port`` on ``host`` so that a router could not listen there.
-
-    Binds with ``SO_REUSEADDR``, as the router does: connections of an earlier run still in
-    TIME_WAIT on the port do not count.
-    """
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        try:
-            s.bind((host, port))
-        except OSError:
-            return True
-    return False
-
-
-#: The range a local run's router port is drawn from (``--port`` unset): registered ports, below
-#: Linux's default ephemeral range (32768-60999), which the kernel hands to outgoing connections.
-#: A port from the ephemeral range could be taken by one (a client of this run already retrying,
-#: say) between the check that it is free and the router's bind, which then fails.
-ROUTER_PORTS = (28000, 32767)
-
-
-def ephemeral_ports() -> tuple[int, int] | None:
-    """The kernel's ephemeral port range ``(low, high)``, or None where it cannot be read."""
-    try:
-        low, high = (int(v) for v in Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split())
-    except (OSError, ValueError):
-        return None
-    return low, high
-
-
-def router_port(host: str = "127.0.0.1") -> int:
-    """A free port on ``host`` for a run's own router: from :data:`ROUTER_PORTS` when that range
-    lies outside the ephemeral one (and has a free port), else any the kernel picks."""
-    low, high = ROUTER_PORTS
-    ephemeral = ephemeral_ports()
-    if ephemeral is None or high < ephemeral[0] or low > ephemeral[1]:
-        with contextlib.suppress(RunError):
-            return free_port(host, low, high)
-    return free_port(host)
 
 
 def formation_command(*args: str) -> list[str]:

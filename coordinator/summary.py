@@ -8,7 +8,6 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from formation import native
 from formation.metrics import summarise
 from protocol.codec import Report
 from protocol.samples import Samples, quantiles
@@ -165,7 +164,7 @@ def run_summary(core: CoordinatorCore, analysis: Analysis, run_id: str, wall: fl
                               **{agent_key(i): (reports[i].rejected if i in reports else None) for i in ids}},
         "processes": process_table(ids, reports, {"pid": os.getpid(), "ppid": os.getppid(),
                                                   "host": socket.gethostname()}),
-        "native": native.status().active,  # this process ran the compiled per-tick modules (formation/native.py)
+        "native": False,  # (whether compiled per-tick modules ran: the compiled hot path was removed; always false)
         "startup_s": core.startup_s,  # the coordinator process's start to tick 0 (every process up)
         "cpu_steal_fraction": cpu_steal,  # of the coordinator's host, over the tick loop (coordinator/steal.py)
         "truth_resends": c.resends,

@@ -46,8 +46,8 @@ from typing import Any
 
 from experiments.results import RunKey
 from experiments.runner import RunOutcome, RunTask, describe
-from formation.children import die_with_parent
 from formation.errors import RunError, UsageError
+from transport.processes import die_with_parent
 
 #: The environment variable Dask itself reads for a scheduler's address.
 SCHEDULER_ENV = "DASK_SCHEDULER_ADDRESS"

@@ -35,11 +35,11 @@ from experiments.predict import Predicted
 from experiments.results import RunKey, format_cell
 from experiments.spec_toml import dump_spec
 from experiments.workers import current_worker, stop_requested, worker_slot
-from formation.children import die_with_parent
 from formation.errors import RunError
 from formation.model import FormationModel, compile_model
 from formation.outputs import TRAJECTORY
 from formation.spec import FormationSpec
+from transport.processes import die_with_parent
 
 FloatArray = NDArray[np.float64]
 

@@ -8,8 +8,7 @@ checks), :mod:`sensing` (the emulated sensor), :mod:`kinematics` (the single int
 :mod:`dynamics` (the robot models' interface and registry), :mod:`robots` (the shipped models: single
 integrator, unicycle, double integrator), :mod:`reference`
 (reference simulator), :mod:`metrics`, :mod:`analysis`, :mod:`outputs`, :mod:`api` (the public
-API below), :mod:`native` (the per-tick modules compiled with mypyc, used when built from these
-sources). None of them imports zenoh or rerun.
+API below). None of them imports zenoh or rerun.
 
 The public API (imported on first use, so ``import formation`` stays cheap)::
 
@@ -21,10 +20,6 @@ The public API (imported on first use, so ``import formation`` stays cheap)::
 from __future__ import annotations
 
 from typing import Any
-
-from formation.native import package_path as _package_path
-
-__path__ = _package_path(__name__, __path__)  # the compiled overlay first, when built from these sources
 
 __version__ = "0.1.0"
 

@@ -46,19 +46,14 @@ def build_parser() -> argparse.ArgumentParser:
     dynamics_commands.register(sub)
     for register in command_registrars():
         register(sub)
-    commands.register_native(sub)
+    commands.register_info(sub)
     return parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``formation`` script; returns the exit code."""
-    from formation import native
-
     parser = build_parser()
     args = parser.parse_args(argv)
-    if native.status().error and args.command != "native":  # a bad FORMATION_NATIVE (e.g. 1 with no usable
-        print(f"formation: error: {native.status().detail}", file=sys.stderr)  # build): nothing runs but the
-        return 2  # command that reports or fixes it
     try:
         code: int = args.handler(args)
         return code

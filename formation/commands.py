@@ -11,7 +11,7 @@ from typing import Any
 import numpy as np
 
 from formation.analysis import load_checked_spec
-from formation.errors import RunError, UsageError
+from formation.errors import UsageError
 from formation.outputs import prepare_out_dir, write_spec_copy, write_summary, write_trajectory
 
 
@@ -38,31 +38,54 @@ def register(sub: Any) -> None:
     p.set_defaults(handler=cmd_simulate)
 
 
-def register_native(sub: Any) -> None:
-    """``formation native`` (registered last: a maintenance command, after the adapters' ones)."""
-    p = sub.add_parser("native", help="whether the compiled hot path is in use, or build it (mypyc)",
-                       description="status: say whether this process would run the per-tick modules compiled "
-                                   "with mypyc or as pure Python, and why. build: compile them from the current "
-                                   "sources (install.sh does this; needs mypy, a C compiler and the Python "
-                                   "headers). FORMATION_NATIVE=0 turns the compiled modules off, 1 requires them.")
-    p.add_argument("action", nargs="?", choices=["status", "build"], default="status",
-                   help="status (default) or build")
-    p.set_defaults(handler=cmd_native)
+def register_info(sub: Any) -> None:
+    """``formation info`` (registered last: a maintenance command, after the adapters' ones)."""
+    p = sub.add_parser("info", help="what is installed: the version, where it runs from, the libraries",
+                       description="Print the project's version, where its code is imported from (an editable "
+                                   "checkout or an installed package), the Python and the versions of the "
+                                   "libraries a run depends on. Every install runs the same pure-Python code.")
+    p.add_argument("--json", action="store_true", help="as JSON")
+    p.set_defaults(handler=cmd_info)
+    # (`formation native` was the compiled hot path's command; it now says what `info` says)
+    legacy = sub.add_parser("native", description="The compiled hot path was removed: every install runs "
+                                                  "pure Python. Prints what `formation info` prints.")
+    legacy.add_argument("action", nargs="?", choices=["status", "build"], default="status", help=argparse.SUPPRESS)
+    legacy.set_defaults(handler=cmd_info, json=False)
 
 
-def cmd_native(args: argparse.Namespace) -> int:
-    from formation import native
+def install_info() -> dict[str, Any]:
+    """The version, the code's location (editable checkout or installed package), Python and libraries."""
+    import platform
+    from importlib.metadata import PackageNotFoundError, distribution, version
+    from pathlib import Path
 
-    if args.action == "build":
+    import formation
+
+    location = Path(formation.__file__).resolve().parent.parent
+    try:
+        direct = distribution("formation-emulator").read_text("direct_url.json") or ""
+    except PackageNotFoundError:
+        direct = ""
+    editable = '"editable": true' in direct
+    libraries: dict[str, str | None] = {}
+    for name in ("numpy", "scipy", "eclipse-zenoh", "rerun-sdk", "msgpack", "dask", "distributed"):
         try:
-            state = native.build()
-        except RuntimeError as error:
-            raise RunError(str(error)) from None
-    else:
-        state = native.status()
-    print(f"{'compiled' if state.active else 'pure Python'} ({state.reason}): {state.detail}",
-          file=sys.stderr if state.error else sys.stdout)
-    return 2 if state.error else 0
+            libraries[name] = version(name)
+        except PackageNotFoundError:
+            libraries[name] = None
+    return {"version": formation.__version__, "location": str(location),
+            "install": "editable checkout" if editable else "installed package",
+            "code": "pure Python", "python": platform.python_version(), "libraries": libraries}
+
+
+def cmd_info(args: argparse.Namespace) -> int:
+    info = install_info()
+    if args.json:
+        print(json.dumps(info, indent=2))
+        return 0
+    print(f"formation {info['version']} ({info['code']}), {info['install']} at {info['location']}")
+    print(f"Python {info['python']}; " + ", ".join(f"{k} {v or 'missing'}" for k, v in info["libraries"].items()))
+    return 0
 
 
 def cmd_check(args: argparse.Namespace) -> int:

@@ -4,7 +4,3 @@ Nothing here imports zenoh or rerun or touches a socket, a session or the clock:
 payload bytes and times in and return what to send (the model is h11). The Zenoh shells are
 ``agents/process.py`` and ``coordinator/world.py``.
 """
-
-from formation.native import package_path as _package_path
-
-__path__ = _package_path(__name__, __path__)  # the compiled overlay first, when built from these sources

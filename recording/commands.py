@@ -91,8 +91,8 @@ def cmd_recorder(args: argparse.Namespace) -> int:
 
     live_url = args.viewer
     if args.spawn:
-        from coordinator.launcher import free_port
         from recording.viewer import spawn_live_viewer
+        from transport.processes import free_port
 
         _proc, live_url = spawn_live_viewer(free_port())
     config = RecorderConfig(keys=keys, out_dir=out, recording_id=args.recording_id or f"formation-{args.run_id}",

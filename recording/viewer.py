@@ -3,7 +3,7 @@
 Both run the ``rerun`` CLI that ships with rerun-sdk as a child process; the child is always
 stopped (SIGTERM, then SIGKILL) when the caller leaves the ``with`` block, however it leaves,
 and gets SIGTERM from the kernel if the caller is killed outright
-(:func:`formation.children.die_with_parent`). The live viewer of ``--spawn`` is the exception:
+(:func:`transport.processes.die_with_parent`). The live viewer of ``--spawn`` is the exception:
 it is the user's window and stays open.
 """
 
@@ -21,9 +21,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from formation.children import die_with_parent
 from formation.errors import RunError
 from recording.stream import rerun_executable
+from transport.processes import die_with_parent
 
 #: Rerun's default ports: web viewer (HTTP) and gRPC data server.
 DEFAULT_WEB_PORT = 9090

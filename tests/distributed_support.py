@@ -14,7 +14,6 @@ from __future__ import annotations
 import contextlib
 import json
 import os
-import random
 import signal
 import socket
 import subprocess
@@ -36,46 +35,9 @@ from formation.spec import load_spec
 from recording.viewer import stop as stop_process
 from tests.conftest import spec_dict
 from tests.tomlwriter import dumps
+from transport.processes import free_port
 
 PORT_RANGE = (17400, 17999)
-
-
-def ephemeral_ports() -> range:
-    """The ports the kernel picks from for outgoing connections and port-0 listeners."""
-    try:
-        low, high = (int(v) for v in Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split())
-    except (OSError, ValueError):
-        low, high = 32768, 60999  # Linux's default
-    return range(low, high + 1)
-
-
-def free_port(ports: tuple[int, int] = PORT_RANGE) -> int:
-    """A free loopback TCP port in ``ports``, never one of :func:`ephemeral_ports`."""
-    return free_ports(1, ports)[0]
-
-
-def free_ports(count: int, ports: tuple[int, int] = PORT_RANGE) -> list[int]:
-    """``count`` distinct free loopback TCP ports in ``ports`` (two calls of :func:`free_port` may
-    draw the same one: a viewer's web and gRPC ports once did, 1 in 600, and it refused to start)."""
-    ephemeral = ephemeral_ports()
-    candidates = [p for p in range(ports[0], ports[1] + 1) if p not in ephemeral]
-    if not candidates:
-        raise RuntimeError(f"ports {ports[0]}-{ports[1]} all lie in the kernel's ephemeral range "
-                           f"{ephemeral.start}-{ephemeral.stop - 1}")
-    found: list[int] = []
-    for _ in range(500):
-        port = random.choice(candidates)
-        if port in found:
-            continue
-        with socket.socket() as s:
-            try:
-                s.bind(("127.0.0.1", port))
-            except OSError:
-                continue
-        found.append(port)
-        if len(found) == count:
-            return found
-    raise RuntimeError(f"no {count} free ports in {ports[0]}-{ports[1]}")
 
 
 def new_run_id(tag: str) -> str:
@@ -300,7 +262,7 @@ def start_router(endpoint: str, timeout: float = 20.0) -> subprocess.Popen[bytes
 @contextlib.contextmanager
 def router(ports: tuple[int, int] = PORT_RANGE) -> Iterator[str]:
     """A ``formation router`` process on a free loopback port in ``ports``; yields its endpoint."""
-    endpoint = f"tcp/127.0.0.1:{free_port(ports)}"
+    endpoint = f"tcp/127.0.0.1:{free_port(within=ports)}"
     proc = start_router(endpoint)
     try:
         yield endpoint
@@ -334,7 +296,7 @@ def run_on_restartable_router(spec: Path, out: Path, run_id: str, *extra: str,
                               ) -> Iterator[tuple[subprocess.Popen[str], RestartableRouter]]:
     """A run (:func:`start_run`) on a :class:`RestartableRouter` of its own (a port in ``ports``);
     on leaving, the run and the router are stopped."""
-    rtr = RestartableRouter(f"tcp/127.0.0.1:{free_port(ports)}")
+    rtr = RestartableRouter(f"tcp/127.0.0.1:{free_port(within=ports)}")
     try:
         run = start_run(spec, out, rtr.endpoint, run_id, *extra)
         try:

@@ -15,21 +15,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from tests.distributed_support import free_port as shared_free_port
-from tests.distributed_support import free_ports as shared_free_ports
-
 PORT_RANGE = (27400, 27999)
 ROOT = Path(__file__).resolve().parent.parent
-
-
-def free_port() -> int:
-    """A free loopback TCP port in the recording tests' range."""
-    return shared_free_port(PORT_RANGE)
-
-
-def free_ports(count: int) -> list[int]:
-    """``count`` distinct free loopback TCP ports in the recording tests' range."""
-    return shared_free_ports(count, PORT_RANGE)
 
 
 def formation(*args: str) -> list[str]:

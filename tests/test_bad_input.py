@@ -32,8 +32,8 @@ import pytest
 
 from formation.cli import build_parser
 from tests.conftest import ROOT
-from tests.distributed_support import free_port
 from tests.test_spec_errors import CASES, Doc
+from transport.processes import free_port
 
 #: Loopback ports of this file (nothing listens there: the commands must not even try).
 PORTS = (24400, 24999)
@@ -137,7 +137,7 @@ def test_pieces_refuse_an_ill_posed_spec_before_looking_for_a_router(
     # timeout of 60 s; start-up and the analysis take about a second, more on a loaded machine
     extra += ["--out", str(out)] if command != "agent" else []  # (an agent writes nothing)
     proc = subprocess.run([sys.executable, "-m", "formation", command, str(spec), *extra,
-                           "--connect", f"tcp/127.0.0.1:{free_port(PORTS)}", "--connect-timeout", "3600"],
+                           "--connect", f"tcp/127.0.0.1:{free_port(within=PORTS)}", "--connect-timeout", "3600"],
                           capture_output=True, text=True, timeout=60, cwd=ROOT)
     assert proc.returncode == 2, proc.stderr
     assert proc.stdout == ""

@@ -44,6 +44,7 @@ import pytest
 import yaml
 
 from tests.recording_support import read_recording, verify
+from transport.processes import free_port
 
 ROOT = Path(__file__).resolve().parents[1]
 FORMATION = Path(sys.executable).with_name("formation")
@@ -64,19 +65,14 @@ RUN_SPECIFIC = {
 }
 
 
-def free_port(taken: set[int], ports: range | None = None) -> int:
-    """A port of ``ports`` (default :data:`PORTS`) nobody listens on (nor was handed out by this test)."""
+def local_port(taken: set[int], ports: range | None = None) -> int:
+    """A port of ``ports`` (default :data:`PORTS`) nobody listens on, nor handed out before (``taken``)."""
     ports = PORTS if ports is None else ports
-    for port in ports:
-        if port in taken:
-            continue
-        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-            try:
-                s.bind(("127.0.0.1", port))
-            except OSError:
-                continue
-        taken.add(port)
-        return port
+    for _ in range(200):
+        port = free_port(within=(ports.start, ports.stop - 1))
+        if port not in taken:
+            taken.add(port)
+            return port
     raise AssertionError(f"no free port in {ports}")
 
 
@@ -193,7 +189,7 @@ def test_viewer_service_command_serves_the_web_viewer_and_the_grpc_proxy() -> No
     for published in viewer["ports"]:
         _, host_port, container_port = published.split(":")
         assert host_port == container_port
-        mapping[container_port] = str(free_port(taken))
+        mapping[container_port] = str(local_port(taken))
     args = [mapping.get(a, "127.0.0.1" if a == "0.0.0.0" else a) for a in viewer["command"]]
     rerun = Path(sys.executable).with_name(viewer["entrypoint"][0])
     proc = subprocess.Popen([str(rerun), *args], stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
@@ -438,7 +434,7 @@ class Stack:
                 m = ENDPOINT.match(str(arg))
                 if m:
                     owner = name if m.group(2) == "0.0.0.0" else m.group(2)
-                    mapping.setdefault((owner, int(m.group(3))), free_port(taken, ports))
+                    mapping.setdefault((owner, int(m.group(3))), local_port(taken, ports))
         return cls(services, project, containers, mapping)
 
     def container(self, name: str) -> Container:
@@ -575,7 +571,7 @@ def test_compose_stack_as_processes_equals_formation_run(tmp_path: Path, contain
 
     ref_out = tmp_path / "formation-run"
     ref = subprocess.run([str(FORMATION), "run", str(spec), "--out", str(ref_out), "--mode", "lockstep",
-                          "--run-id", run_id, "--port", str(free_port(taken)), "--quiet"],
+                          "--run-id", run_id, "--port", str(local_port(taken)), "--quiet"],
                          capture_output=True, text=True, timeout=150, stdin=subprocess.DEVNULL)
     assert ref.returncode == 0, ref.stderr
     reference = json.loads((ref_out / "summary.json").read_text())

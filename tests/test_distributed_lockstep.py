@@ -20,9 +20,9 @@ from formation.metrics import distance_errors
 from formation.model import compile_model
 from formation.spec import load_spec
 from tests.distributed_support import (
+    PORT_RANGE,
     alive,
     formation,
-    free_port,
     new_run_id,
     reference,
     router,
@@ -32,6 +32,7 @@ from tests.distributed_support import (
     wait_gone,
     write_spec,
 )
+from transport.processes import free_port
 
 pytestmark = pytest.mark.slow
 
@@ -42,7 +43,7 @@ def run(spec: Path, out: Path, *extra: str, timeout: float = 120.0) -> subproces
     """``formation run SPEC --out OUT`` on a fresh loopback port (unless ``--connect`` is in ``extra``)."""
     args = ["run", str(spec), "--out", str(out), "--no-record", "--quiet", "--run-id", new_run_id("ls")]
     if "--connect" not in extra:
-        args += ["--port", str(free_port())]
+        args += ["--port", str(free_port(within=PORT_RANGE))]
     return subprocess.run(formation(*args, *extra), capture_output=True, text=True, timeout=timeout, check=False)
 
 

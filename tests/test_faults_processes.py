@@ -22,7 +22,6 @@ from tests.distributed_support import (
     assert_equals_frozen_reference,
     children,
     cmdline,
-    ephemeral_ports,
     find_child,
     formation,
     kill_quietly,
@@ -38,6 +37,7 @@ from tests.distributed_support import (
     watched_run,
     write_spec,
 )
+from transport.processes import ephemeral_ports
 
 pytestmark = pytest.mark.slow
 
@@ -157,20 +157,21 @@ def test_run_started_router_is_stopped_too(tmp_path: Path) -> None:
     assert router_pid in kids
     assert not wait_gone(kids, 5.0)
     assert 28000 <= port <= 32767
-    assert port not in ephemeral_ports()
+    ephemeral = ephemeral_ports() or (32768, 60999)
+    assert not ephemeral[0] <= port <= ephemeral[1]
     assert summary(out)["ticks"] >= 1
 
 
 def test_default_router_port_range_and_its_fallback(monkeypatch: pytest.MonkeyPatch) -> None:
     """The range is used where it lies outside the ephemeral one; where the machine's ephemeral
     range covers it, a port the kernel picks (the only choice that cannot be raced there)."""
-    from coordinator import launcher
+    from transport import processes
 
-    assert launcher.ROUTER_PORTS == (28000, 32767)
-    monkeypatch.setattr(launcher, "ephemeral_ports", lambda: (32768, 60999))  # Linux's default
-    assert all(28000 <= launcher.router_port() <= 32767 for _ in range(20))
-    monkeypatch.setattr(launcher, "ephemeral_ports", lambda: (1024, 65535))  # covers the range
-    picked = [launcher.router_port() for _ in range(20)]
+    assert processes.ROUTER_PORTS == (28000, 32767)
+    monkeypatch.setattr(processes, "ephemeral_ports", lambda: (32768, 60999))  # Linux's default
+    assert all(28000 <= processes.router_port() <= 32767 for _ in range(20))
+    monkeypatch.setattr(processes, "ephemeral_ports", lambda: (1024, 65535))  # covers the range
+    picked = [processes.router_port() for _ in range(20)]
     assert all(1024 <= p <= 65535 for p in picked)
     assert any(not 28000 <= p <= 32767 for p in picked)  # the kernel's choice, not the range
 

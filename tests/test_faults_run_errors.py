@@ -28,7 +28,6 @@ from formation.analysis import analyse
 from formation.spec import load_spec
 from tests.distributed_support import (
     formation,
-    free_port,
     kill_quietly,
     new_run_id,
     reference,
@@ -39,6 +38,7 @@ from tests.distributed_support import (
     wait_checkpoint,
     write_spec,
 )
+from transport.processes import free_port
 
 pytestmark = pytest.mark.slow
 
@@ -52,7 +52,7 @@ def test_a_diverging_run_stops_with_exit_4_at_the_tick_it_diverges(tmp_path: Pat
     assert analysis.rates.dt_max < 0.05  # unstable by theory: dt = 0.05 s > 2/lambda_max ~ 0.0147 s
     out = tmp_path / "out"
     done = subprocess.run(formation("run", str(spec), "--out", str(out), "--no-record", "--quiet", "--mode", mode,
-                                    "--port", str(free_port(PORTS)), "--run-id", new_run_id("diverge")),
+                                    "--port", str(free_port(within=PORTS)), "--run-id", new_run_id("diverge")),
                           capture_output=True, text=True, timeout=120, check=False)
     assert done.returncode == 4, done.stderr
     m = re.fullmatch(r"formation: error: the formation diverged at tick (\d+) \(\|u\| >= 1e\+09 m/s\); "

@@ -14,8 +14,8 @@ import pytest
 import formation
 from formation.errors import SpecError
 from tests.conftest import ROOT, SPECS, spec_dict
-from tests.distributed_support import free_port
 from tests.tomlwriter import dumps
+from transport.processes import free_port
 
 PORTS = (25400, 25999)
 
@@ -69,7 +69,7 @@ def test_the_readme_example_runs(tmp_path: Path, monkeypatch: pytest.MonkeyPatch
     call = 'run_distributed("specs/rectangle_2d.toml", "runs/rectangle")'
     assert call in code
     code = code.replace(call, f'run_distributed({str(short)!r}, {str(tmp_path / "out")!r}, '
-                              f'port={free_port(PORTS)})')
+                              f'port={free_port(within=PORTS)})')
     monkeypatch.chdir(ROOT)
     scope: dict[str, object] = {"__name__": "readme"}
     exec(compile(code, "README.md", "exec"), scope)

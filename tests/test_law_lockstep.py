@@ -16,8 +16,9 @@ import numpy as np
 import pytest
 
 from tests.conftest import spec_dict
-from tests.distributed_support import formation, free_port, new_run_id, reference, router, summary, trajectory
+from tests.distributed_support import formation, new_run_id, reference, router, summary, trajectory
 from tests.tomlwriter import dumps
+from transport.processes import free_port
 
 pytestmark = pytest.mark.slow
 
@@ -144,7 +145,8 @@ def test_a_users_law_in_a_file_outside_the_project_runs_with_simulate_and_run(tm
     assert checked.returncode == 0, checked.stdout + checked.stderr
     done = cli("simulate", "mywork/spec.toml", "--out", "sim", "--no-record", "--quiet")
     assert done.returncode == 0, done.stderr
-    done = cli("run", "mywork/spec.toml", "--out", "run", "--no-record", "--quiet", "--port", str(free_port(PORTS)))
+    port = str(free_port(within=PORTS))
+    done = cli("run", "mywork/spec.toml", "--out", "run", "--no-record", "--quiet", "--port", port)
     assert done.returncode == 0, done.stderr
     _, p_sim, _ = trajectory(tmp_path / "sim")
     _, p_run, _ = trajectory(tmp_path / "run")

@@ -32,10 +32,11 @@ import pytest
 
 from formation.analysis import analyse
 from formation.spec import load_spec
-from tests.distributed_support import formation, free_port, new_run_id, stop, summary, wait_checkpoint
+from tests.distributed_support import formation, new_run_id, stop, summary, wait_checkpoint
 from tests.flood_support import Flood, FloodReport
 from tests.tomlwriter import dumps
 from transport.keys import KeySpace
+from transport.processes import free_port
 
 pytestmark = pytest.mark.slow
 
@@ -102,7 +103,7 @@ def test_spec_has_the_margins_the_flood_needs(tmp_path: Path) -> None:
 def test_flood_without_secure_is_counted_and_the_run_completes(tmp_path: Path) -> None:
     spec = triangle_spec(tmp_path)
     out = tmp_path / "out"
-    port, run_id = free_port(PORTS), new_run_id("flood")
+    port, run_id = free_port(within=PORTS), new_run_id("flood")
     run = start_run(spec, out, port, run_id)
     try:
         wait_checkpoint(out, run)  # tick 0 is done: every process listens
@@ -136,7 +137,7 @@ def test_flood_without_secure_is_counted_and_the_run_completes(tmp_path: Path) -
 def test_flood_against_secure_run_never_gets_in(tmp_path: Path) -> None:
     spec = triangle_spec(tmp_path, SECURE_TICKS)
     out = tmp_path / "out"
-    port, run_id = free_port(PORTS), new_run_id("floodsec")
+    port, run_id = free_port(within=PORTS), new_run_id("floodsec")
     run = start_run(spec, out, port, run_id, "--secure", "--no-record")  # (the recorder would only add start-up time)
     try:
         wait_checkpoint(out, run)  # tick 0 is done: the run's router is up and lets the run's processes in

@@ -19,7 +19,8 @@ import pytest
 from formation.cli import main
 from recording import entities as ent
 from recording.screenshot import browser_available, capture, colour_pixels, distinct_colours
-from tests.recording_support import ROOT, alive, children_of, formation, free_ports, served_url
+from tests.recording_support import PORT_RANGE, ROOT, alive, children_of, formation, served_url
+from transport.processes import free_ports
 
 REASON = browser_available()
 pytestmark = [pytest.mark.slow, pytest.mark.skipif(REASON is not None, reason=f"no browser: {REASON}")]
@@ -29,7 +30,7 @@ def test_default_blueprint_in_headless_chromium(tmp_path: Path) -> None:
     run = tmp_path / "run"
     assert main(["simulate", str(ROOT / "specs" / "rectangle_2d.toml"), "--out", str(run), "--quiet",
                  "--ticks", "300"]) == 0
-    web, grpc = free_ports(2)
+    web, grpc = free_ports(2, within=PORT_RANGE)
     proc = subprocess.Popen(formation("view", str(run), "--web", "--web-port", str(web), "--grpc-port", str(grpc)),
                             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:

@@ -26,9 +26,10 @@ from protocol.codec import Event, FlushRequest
 from protocol.telemetry import TelemetryBuffer, WorldBuffer, decode_telemetry, decode_world
 from recording.commands import RECORDER_NICE
 from recording.recorder import Ledger, RunRecorder
-from tests.distributed_support import formation, free_port, new_run_id, start_router, stop, write_spec
+from tests.distributed_support import formation, new_run_id, start_router, stop, write_spec
 from tests.recording_support import read_recording, verify
 from transport.keys import KeySpace
+from transport.processes import free_port
 from transport.session import client_options, open_session
 
 pytestmark = pytest.mark.slow
@@ -52,7 +53,7 @@ def test_pieces_one_by_one_make_one_recording_equal_to_the_reference_s(tmp_path:
     spec = write_spec(tmp_path, "rectangle_2d", ticks=240, noise={"position_sigma": 0.02}, delay={"steps": 2},
                       loss={"probability": 0.25})
     out, sim = tmp_path / "run", tmp_path / "sim"
-    endpoint = f"tcp/127.0.0.1:{free_port(PORTS)}"
+    endpoint = f"tcp/127.0.0.1:{free_port(within=PORTS)}"
     router = start_router(endpoint)
     procs: tuple[subprocess.Popen[str], ...] = ()
     try:
@@ -132,7 +133,7 @@ def test_garbage_on_the_recorders_keys_is_dropped_and_counted(tmp_path: Path) ->
     out = tmp_path / "run"
     run_id = new_run_id("busgarbage")
     keys = KeySpace(run_id)
-    endpoint = f"tcp/127.0.0.1:{free_port(PORTS)}"
+    endpoint = f"tcp/127.0.0.1:{free_port(within=PORTS)}"
     router = start_router(endpoint)
     procs: tuple[subprocess.Popen[str], ...] = ()
     try:
@@ -177,7 +178,8 @@ def test_a_dead_recorder_does_not_stop_the_run(tmp_path: Path) -> None:
 
     spec = write_spec(tmp_path, "rectangle_2d", ticks=3000)
     out = tmp_path / "run"
-    run = subprocess.Popen(formation("run", str(spec), "--out", str(out), "--quiet", "--port", str(free_port(PORTS))),
+    port = str(free_port(within=PORTS))
+    run = subprocess.Popen(formation("run", str(spec), "--out", str(out), "--quiet", "--port", port),
                            stderr=subprocess.PIPE, text=True)
     try:
         recorder = find_child(run.pid, "recorder")

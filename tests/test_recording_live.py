@@ -14,8 +14,9 @@ import rerun as rr
 from recording.stream import rerun_executable
 from tests.conftest import ROOT, spec_dict
 from tests.distributed_support import wait_port
-from tests.recording_support import free_port
+from tests.recording_support import PORT_RANGE
 from tests.tomlwriter import dumps
+from transport.processes import free_port
 
 pytestmark = [
     pytest.mark.slow,
@@ -30,7 +31,7 @@ def test_run_streams_to_a_running_viewer(tmp_path: Path) -> None:
     doc["run"] = {"dt": 0.01, "duration": 2.0, "seed": 0}
     spec = tmp_path / "short.toml"
     spec.write_text(dumps(doc))
-    port = free_port()
+    port = free_port(within=PORT_RANGE)
     live = tmp_path / "live.rrd"
     server = subprocess.Popen([rerun, "--serve-grpc", "--port", str(port), "--save", str(live)],
                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)

@@ -16,8 +16,9 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from tests.conftest import spec_dict
-from tests.recording_support import Recording, free_port, read_recording, run_cli, verify
+from tests.recording_support import PORT_RANGE, Recording, read_recording, run_cli, verify
 from tests.tomlwriter import dumps
+from transport.processes import free_port
 
 pytestmark = pytest.mark.slow
 
@@ -28,7 +29,8 @@ def _run(tmp: Path, base: str, ticks: int, *extra: str) -> tuple[Path, dict[str,
     spec = tmp / f"{base}.toml"
     spec.write_text(dumps(doc))
     out = tmp / base
-    done = run_cli("run", str(spec), "--out", str(out), "--quiet", "--port", str(free_port()), *extra, timeout=180)
+    port = str(free_port(within=PORT_RANGE))
+    done = run_cli("run", str(spec), "--out", str(out), "--quiet", "--port", port, *extra, timeout=180)
     assert done.returncode == 0, done.stderr
     return out, doc, json.loads((out / "summary.json").read_text())
 

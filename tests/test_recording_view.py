@@ -19,15 +19,15 @@ from recording.verify import verify_recording
 from recording.viewer import web_url
 from tests.distributed_support import wait_gone
 from tests.recording_support import (
+    PORT_RANGE,
     ROOT,
     alive,
     children_of,
     formation,
-    free_port,
-    free_ports,
     read_recording,
     served_url,
 )
+from transport.processes import free_port, free_ports
 
 
 @pytest.fixture(scope="module")
@@ -46,19 +46,20 @@ def test_view_errors_are_one_line(tmp_path: Path, run_dir: Path, cli: Callable[.
         2, "", f"formation: error: {tmp_path}: no recording.rrd (was the run made with --no-record?)\n")
     assert cli("view", str(run_dir), "--web", "--web-port", "0") == (
         2, "", "formation: error: --web-port: expected a port in 1..65535, got 0\n")
-    port = free_port()
+    port = free_port(within=PORT_RANGE)
     assert cli("view", str(run_dir), "--web", "--web-port", str(port), "--grpc-port", str(port)) == (
         2, "", f"formation: error: --web-port and --grpc-port must differ, both are {port}\n")
     with socket.socket() as busy:
         busy.bind(("127.0.0.1", port))
         busy.listen()
-        assert cli("view", str(run_dir), "--web", "--web-port", str(port), "--grpc-port", str(free_port())) == (
+        grpc = str(free_port(within=PORT_RANGE))
+        assert cli("view", str(run_dir), "--web", "--web-port", str(port), "--grpc-port", grpc) == (
             4, "", f"formation: error: port {port} on 127.0.0.1 is already in use\n")
 
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
 def test_view_web_serves_and_stops_cleanly(run_dir: Path, sig: signal.Signals) -> None:
-    web, grpc = free_ports(2)
+    web, grpc = free_ports(2, within=PORT_RANGE)
     proc = subprocess.Popen(formation("view", str(run_dir), "--web", "--web-port", str(web), "--grpc-port", str(grpc)),
                             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
@@ -85,7 +86,7 @@ def test_view_web_serves_and_stops_cleanly(run_dir: Path, sig: signal.Signals) -
 
 
 def test_view_web_killed_outright_takes_its_viewer_server_along(run_dir: Path) -> None:
-    web, grpc = free_ports(2)
+    web, grpc = free_ports(2, within=PORT_RANGE)
     proc = subprocess.Popen(formation("view", str(run_dir), "--web", "--web-port", str(web), "--grpc-port", str(grpc)),
                             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
     kids: set[int] = set()
@@ -126,7 +127,7 @@ def test_view_salvages_an_unfinished_recording_first(tmp_path: Path, run_dir: Pa
     os.truncate(rrd, rrd.stat().st_size - 200)  # the footer and the end of the last message are gone
     with pytest.raises(RunError, match="Verification failed"):
         verify_recording(rrd)
-    web, grpc = free_ports(2)
+    web, grpc = free_ports(2, within=PORT_RANGE)
     proc = subprocess.Popen(formation("view", str(run), "--web", "--web-port", str(web), "--grpc-port", str(grpc)),
                             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:

@@ -24,9 +24,9 @@ from typing import Any
 import pytest
 
 from formation.errors import UsageError
-from tests.distributed_support import free_port as shared_free_port
 from transport import security
 from transport.keys import KeySpace
+from transport.processes import free_port
 
 zenoh = pytest.importorskip("zenoh")
 
@@ -38,10 +38,6 @@ NEIGHBOURS = {1: (2, 3, 4), 2: (1, 3), 3: (1, 2, 4), 4: (1, 3)}
 #: for a loaded machine. No test waits for something *not* to arrive: a later message on the same
 #: path (a sentinel, see :func:`barrier`) is the proof that an earlier one was dropped.
 WAIT_S = 20.0
-
-
-def free_port() -> int:
-    return shared_free_port(PORTS)
 
 
 def config(mode: str, entries: dict[str, Any]) -> Any:
@@ -58,7 +54,7 @@ def secured(tmp_path: Path) -> Iterator[tuple[KeySpace, str, security.RunSecurit
     """A router enforcing the run's policy; yields (keys, endpoint, the run's secret files)."""
     keys = KeySpace(f"acl-{os.getpid()}-{random.randint(0, 10**6)}")
     files = security.write_run_security(tmp_path / "secrets", keys, NEIGHBOURS)
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    endpoint = f"tcp/127.0.0.1:{free_port(within=PORTS)}"
     entries = security.load_entries(files.router_config)
     with zenoh.open(config("router", {"listen/endpoints": [endpoint], **entries})):
         yield keys, endpoint, files
@@ -425,7 +421,7 @@ def test_tls_with_credentials_and_policy(tmp_path: Path) -> None:
     tls.check(for_router=True)
     keys = KeySpace("tls-run")
     files = security.write_run_security(tmp_path / "secrets", keys, NEIGHBOURS, tls)
-    endpoint = f"tls/localhost:{free_port()}"
+    endpoint = f"tls/localhost:{free_port(within=PORTS)}"
     with zenoh.open(config("router", {"listen/endpoints": [endpoint], **security.load_entries(files.router_config)})):
         user, password = security.load_credentials(files.credentials_of("agent-2"))
         no_ca = security.client_entries(user, password)

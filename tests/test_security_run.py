@@ -35,18 +35,14 @@ from tests.distributed_support import (
     wait_gone,
     write_spec,
 )
-from tests.distributed_support import free_port as shared_free_port
 from tests.security_support import attack
 from transport.keys import KeySpace
+from transport.processes import free_port
 
 pytestmark = pytest.mark.slow
 
 PORTS = (22400, 22999)
 TICKS = 900
-
-
-def free_port() -> int:
-    return shared_free_port(PORTS)
 
 
 def flag_value(pid: int, flag: str) -> str:
@@ -58,7 +54,7 @@ def test_rogue_client_is_refused_everything(tmp_path: Path) -> None:
     spec = write_spec(tmp_path, "rectangle_2d", ticks=TICKS, noise={"position_sigma": 0.01})
     out = tmp_path / "out"
     run_id = new_run_id("secure")
-    port = free_port()
+    port = free_port(within=PORTS)
     endpoint = f"tcp/127.0.0.1:{port}"
     run = subprocess.Popen(formation("run", str(spec), "--out", str(out), "--secure", "--port", str(port),
                                      "--run-id", run_id, "--no-record", "--quiet"),
@@ -113,7 +109,8 @@ def test_secure_run_over_tls_reproduces_the_reference(tmp_path: Path) -> None:
     tls = make_certificates(tmp_path)
     spec = write_spec(tmp_path, "rectangle_2d", ticks=300)
     out = tmp_path / "out"
-    run = subprocess.Popen(formation("run", str(spec), "--out", str(out), "--secure", "--port", str(free_port()),
+    port = str(free_port(within=PORTS))
+    run = subprocess.Popen(formation("run", str(spec), "--out", str(out), "--secure", "--port", port,
                                      "--tls-ca", str(tls.ca_certificate), "--tls-certificate",
                                      str(tls.router_certificate), "--tls-key", str(tls.router_private_key),
                                      "--run-id", new_run_id("tls"), "--no-record", "--quiet"),

@@ -22,9 +22,10 @@ from pathlib import Path
 import pytest
 
 from tests.dask_support import PORT_RANGE, DaskProcesses, in_netns, wait_for_workers
-from tests.distributed_support import alive, children, free_port, wait_gone
+from tests.distributed_support import alive, children, wait_gone
 from tests.netns_support import Host, StarTestbed, net_namespace
 from tests.test_sweep_cli import mentioning
+from transport.processes import free_port
 
 ROOT = Path(__file__).resolve().parent.parent
 RECTANGLE = str(ROOT / "specs" / "rectangle_2d.toml")
@@ -63,7 +64,7 @@ def cluster(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[str, Das
     """A scheduler and two single-threaded workers (``w1``, ``w2``, with nannies) on 127.0.0.1."""
     procs = DaskProcesses(tmp_path_factory.mktemp("dask"))
     try:
-        address = procs.scheduler("127.0.0.1", free_port(PORT_RANGE))
+        address = procs.scheduler("127.0.0.1", free_port(within=PORT_RANGE))
         procs.worker(address, "w1")
         procs.worker(address, "w2")
         wait_for_workers(address, 2)
@@ -182,7 +183,7 @@ def test_a_scheduler_that_dies_mid_sweep_is_exit_4_and_keeps_the_finished_runs(t
     procs = DaskProcesses(tmp_path)
     errors = tmp_path / "stderr.txt"
     try:
-        address = procs.scheduler("127.0.0.1", free_port(PORT_RANGE))
+        address = procs.scheduler("127.0.0.1", free_port(within=PORT_RANGE))
         wait_for_workers(address, 0)  # the scheduler answers
         out = tmp_path / "s"
         grid = ["--noise", "0,0.02", "--delay", "0,3", "--seeds", "8", "--duration", "10", "--no-report"]
@@ -232,7 +233,7 @@ def test_a_scheduler_that_dies_mid_sweep_is_exit_4_and_keeps_the_finished_runs(t
 
 
 def test_an_unreachable_scheduler_is_one_line_exit_4_within_seconds(tmp_path: Path) -> None:
-    address = f"tcp://127.0.0.1:{free_port(PORT_RANGE)}"  # nothing listens there
+    address = f"tcp://127.0.0.1:{free_port(within=PORT_RANGE)}"  # nothing listens there
     out = tmp_path / "u"
     start = time.monotonic()
     done = sweep(*GRID, "--scheduler", address, "--out", str(out))

@@ -15,8 +15,9 @@ from pathlib import Path
 
 import pytest
 
-from tests.distributed_support import formation, free_port, new_run_id, router, stop, wait_port, write_spec
+from tests.distributed_support import PORT_RANGE, formation, new_run_id, router, stop, wait_port, write_spec
 from transport.liveliness import watch_tokens
+from transport.processes import free_port
 from transport.session import client_options, open_session
 from transport.wakeup import Waker
 
@@ -86,7 +87,7 @@ def test_waker_heartbeat_and_wake_end_a_blocked_recv() -> None:
 
 
 def test_router_runs_until_sigterm_and_exits_0() -> None:
-    port = free_port()
+    port = free_port(within=PORT_RANGE)
     proc = subprocess.Popen(formation("router", "--listen", f"tcp/127.0.0.1:{port}"), stderr=subprocess.PIPE, text=True)
     try:
         wait_port(port, proc)  # it listens: its handlers were installed before it opened the session
