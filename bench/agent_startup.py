@@ -36,9 +36,9 @@ t0 = time.perf_counter()
 from formation.cli import build_parser
 build_parser()
 import agents.process
-from agents.controller import LocalController
+from protocol.controller import LocalController
 from formation.model import compile_model
-from formation.spec import load_spec
+from formation.plugins import load_spec
 spec = load_spec({path!r})
 model = compile_model(spec)
 LocalController.for_agent(model.neighbourhood(spec.ids[-1]))

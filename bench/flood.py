@@ -61,7 +61,7 @@ from soak import sigterm_as_interrupt, stop_run  # noqa: E402
 from coordinator.launcher import new_run_id  # noqa: E402
 from formation.errors import SpecError  # noqa: E402
 from formation.outputs import atomic_write_bytes  # noqa: E402
-from formation.spec import load_spec  # noqa: E402
+from formation.plugins import load_spec  # noqa: E402
 from tests.flood_support import Flood, FloodReport  # noqa: E402
 from tests.tomlwriter import dumps  # noqa: E402
 from transport.keys import KeySpace  # noqa: E402

@@ -58,8 +58,8 @@ from formations import strip_spec  # noqa: E402
 
 from coordinator.steal import cpu_time, stolen_since  # noqa: E402
 from formation.model import compile_model  # noqa: E402
+from formation.plugins import load_spec  # noqa: E402
 from formation.reference import simulate  # noqa: E402
-from formation.spec import load_spec  # noqa: E402
 
 #: Ticks per run for 4 agents; larger formations run proportionally fewer (--scale multiplies).
 BASE_TICKS = 2000

@@ -60,8 +60,8 @@ from coordinator.steal import cpu_time, stolen_since  # noqa: E402
 from formation.analysis import analyse  # noqa: E402
 from formation.metrics import target_errors  # noqa: E402
 from formation.model import compile_model  # noqa: E402
+from formation.plugins import load_spec  # noqa: E402
 from formation.reference import simulate  # noqa: E402
-from formation.spec import load_spec  # noqa: E402
 
 DT = 0.01
 HZ = os.sysconf("SC_CLK_TCK")

@@ -41,7 +41,10 @@ sys.path.insert(0, str(ROOT / "bench"))
 from formations import strip_spec  # noqa: E402
 
 from formation.model import FormationModel, compile_model  # noqa: E402
-from formation.spec import load_spec  # noqa: E402
+from formation.plugins import (
+    load_spec,
+    with_dynamics,
+)
 from protocol import codec  # noqa: E402
 from protocol.agent import AgentCore, Publish  # noqa: E402
 from protocol.coordinator import CoordinatorCore, TruthOut  # noqa: E402
@@ -50,7 +53,7 @@ from protocol.telemetry import TelemetryBuffer  # noqa: E402
 
 def load_model(spec_path: Path, dynamics: str | None) -> FormationModel:
     spec = load_spec(spec_path)
-    return compile_model(spec if dynamics is None else spec.with_dynamics(dynamics))
+    return compile_model(spec if dynamics is None else with_dynamics(spec, dynamics))
 
 
 class Disturbance:

@@ -7,6 +7,7 @@ from pathlib import Path
 from typing import Any
 
 from formation.errors import RunError, UsageError
+from formation.extensions import load_recorder
 from transport.flags import add_record_flags, add_router_tls_flags, add_session_flags, require_recording, secure_options
 from transport.keys import KeySpace, check_run_id
 from transport.session import DEFAULT_LEASE_MS, DEFAULT_ROUTER_LISTEN
@@ -188,7 +189,5 @@ def cmd_run(args: argparse.Namespace) -> int:
     )
     code = launcher.run()
     if record:
-        from recording.verify import salvage_if_unfinished
-
-        salvage_if_unfinished(out, "formation run")
+        load_recorder("salvage", "formation run")(out, "formation run")
     return code

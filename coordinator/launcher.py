@@ -31,6 +31,7 @@ from pathlib import Path
 from typing import Any
 
 from formation.errors import RunError, UsageError
+from formation.extensions import load_recorder
 from transport.processes import die_with_parent, free_port, router_port
 from transport.security import RECORDER_USER
 
@@ -272,16 +273,10 @@ def new_run_id() -> str:
     return uuid.uuid4().hex[:12]
 
 
-def spawn_live_viewer() -> str | None:
-    """Start a native Rerun viewer for live data (left open after the run); its gRPC URL, or None."""
-    try:
-        from recording.viewer import spawn_live_viewer as spawn
-    except ModuleNotFoundError as err:
-        if err.name not in ("recording.viewer", "recording"):
-            raise
-        return None
-    _proc, url = spawn(free_port())
-    return url
+def spawn_live_viewer() -> str:
+    """Start a native Rerun viewer for live data (left open after the run); its gRPC URL."""
+    _proc, url = load_recorder("viewer", "--spawn")(free_port())
+    return str(url)
 
 
 def check_port(port: int | None) -> None:

@@ -22,6 +22,7 @@ from formation.analysis import Analysis
 from formation.errors import AgentLostError, RunError
 from formation.metrics import distance_errors
 from formation.outputs import write_summary, write_trajectory
+from formation.plugins import robot_of
 from protocol.coordinator import CoordinatorCore
 
 
@@ -41,7 +42,7 @@ def write_checkpoint(core: CoordinatorCore, out_dir: Path, rows: tuple[Any, ...]
         t = np.append(t, k * core.dt)
         traj = np.concatenate([traj, np.array(p)[None]], axis=0)
         state = np.concatenate([state, np.array(s).reshape(1, core.n, -1)], axis=0)
-    write_trajectory(out_dir, t, traj, core.model.ids, core.spec.robot.state_outputs(state))
+    write_trajectory(out_dir, t, traj, core.model.ids, robot_of(core.spec).state_outputs(state))
 
 
 class CheckpointWriter:

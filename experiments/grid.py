@@ -5,7 +5,7 @@ A *point* fixes every axis: measurement noise (m), delay (ticks), loss probabili
 model (by name). An axis not given on the command line keeps the spec's value (gain scale 1, no
 compass error, the spec's law and model). A point applied to the frozen spec gives a new validated spec
 (:meth:`FormationSpec.with_overrides`); the compass error rebuilds the frames of the agents that
-have a compass under the point's law (:attr:`FormationSpec.compass_agent_ids`: the orientation
+have a compass under the point's law (:func:`formation.plugins.compass_of`: the orientation
 agents for the paper's law, every agent for the displacement and bearing laws) with
 :func:`dataclasses.replace`.
 
@@ -26,19 +26,12 @@ import typing
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, fields, replace
 
+from formation import plugins
 from formation.dynamics import DYNAMICS
 from formation.errors import SpecError, UsageError
 from formation.law import LAWS
-from formation.spec import (
-    DEFAULT_DYNAMICS,
-    MAX_DELAY_STEPS,
-    MAX_TICKS,
-    DelaySpec,
-    FormationSpec,
-    LossSpec,
-    NoiseSpec,
-    validate_spec,
-)
+from formation.plugins import compass_of, validate_spec
+from formation.spec import DEFAULT_DYNAMICS, MAX_DELAY_STEPS, MAX_TICKS, DelaySpec, FormationSpec, LossSpec, NoiseSpec
 
 #: Compass-error patterns: ``alternating`` rotates the orientation agents by +d, -d, +d, ... in
 #: ascending id order; ``uniform`` rotates every one by +d.
@@ -181,21 +174,21 @@ def parse_axes(
     for name in axes.dynamics:
         for law_name in axes.law:
             try:
-                with_dynamics(with_law(spec, law_name), name)
+                under_dynamics(under_law(spec, law_name), name)
             except SpecError as err:
                 raise UsageError(f"--dynamics: {name!r} cannot run spec {spec.name!r}: {err.message}") from None
     for name in axes.law:
         try:
-            with_law(spec, name)
+            under_law(spec, name)
         except SpecError as err:
             raise UsageError(f"--law: {name!r} cannot run spec {spec.name!r}: {err.message}") from None
-    if any(d != 0.0 for d in axes.misalign_deg) and not any(with_law(spec, x).compass_agent_ids for x in axes.law):
+    if any(d != 0.0 for d in axes.misalign_deg) and not any(compass_of(under_law(spec, x)) for x in axes.law):
         raise UsageError(f"--misalign-deg: under {', '.join(axes.law)} no agent of spec {spec.name!r} has a compass "
                          "(shape-only control), so a compass error changes nothing")
     return axes
 
 
-def with_law(spec: FormationSpec, law: str) -> FormationSpec:
+def under_law(spec: FormationSpec, law: str) -> FormationSpec:
     """``spec`` under the control law ``law``: the spec itself if it is its law, else that law with
     the spec's gains where the law has them (its defaults otherwise) and the speed limit kept."""
     if law == spec.control.law:
@@ -203,17 +196,17 @@ def with_law(spec: FormationSpec, law: str) -> FormationSpec:
     names = {p.name for p in LAWS.resolve(law, "--law")[1].parameters}
     c = spec.control
     gains = {name: getattr(c, name) for name in ("shape_gain", "orientation_gain") if name in names}
-    return spec.with_law(law, **gains)
+    return plugins.with_law(spec, law, **gains)
 
 
-def with_dynamics(spec: FormationSpec, model: str) -> FormationSpec:
+def under_dynamics(spec: FormationSpec, model: str) -> FormationSpec:
     """``spec`` under the robot model ``model``: the spec itself if it is its model, else that model
     with its default parameters (initial headings dropped when it has none)."""
-    return spec if model == spec.dynamics.model else spec.with_dynamics(model)
+    return spec if model == spec.dynamics.model else plugins.with_dynamics(spec, model)
 
 
 def misalign(spec: FormationSpec, degrees: float, pattern: str) -> FormationSpec:
-    """Rotate the frames of the agents with a compass (:attr:`FormationSpec.compass_agent_ids`:
+    """Rotate the frames of the agents with a compass (:func:`formation.plugins.compass_of`:
     the orientation agents under the paper's law) by the compass error ``degrees`` (allow_misaligned).
 
     ``alternating``: +, -, +, ... in ascending id order; ``uniform``: all +. 2-D adds to
@@ -224,7 +217,7 @@ def misalign(spec: FormationSpec, degrees: float, pattern: str) -> FormationSpec
         return spec
     if pattern not in PATTERNS:
         raise ValueError(f"unknown compass-error pattern {pattern!r}")
-    oriented = sorted(spec.compass_agent_ids)
+    oriented = sorted(compass_of(spec))
     signs = {agent_id: 1.0 if pattern == "uniform" or k % 2 == 0 else -1.0 for k, agent_id in enumerate(oriented)}
     agents = []
     for a in spec.agents:
@@ -250,13 +243,13 @@ def apply_point(spec: FormationSpec, point: Point, seed: int, duration: float | 
     if run.ticks > MAX_TICKS:
         raise UsageError(f"--dt: dt = {point.dt:g} s gives {run.ticks} ticks, more than the limit of {MAX_TICKS}")
     try:
-        spec = with_dynamics(with_law(spec, point.law), point.dynamics)
+        spec = under_dynamics(under_law(spec, point.law), point.dynamics)
         c = spec.control  # (replace keeps the law and its other parameters)
         control = replace(c, shape_gain=point.gain * c.shape_gain, orientation_gain=point.gain * c.orientation_gain)
-        varied = spec.with_overrides(
+        varied = validate_spec(spec.with_overrides(
             noise=NoiseSpec(point.noise), delay=DelaySpec(point.delay), loss=LossSpec(point.loss),
             control=control, run=run,
-        )
+        ))
         return misalign(varied, point.misalign_deg, point.misalign_pattern)
     except SpecError as err:  # pragma: no cover - the axes are validated above
         raise UsageError(f"sweep point {point}: {err}") from None

@@ -35,6 +35,7 @@ from numpy.typing import NDArray
 from experiments.measure import headline_orientation
 from formation.metrics import orientation_errors_deg
 from formation.model import FormationModel, compile_model
+from formation.plugins import law_of, robot_of
 from formation.spec import DEFAULT_LAW, FormationSpec
 from formation.stability import decay_rate, misaligned_equilibrium, model_loop, noise_gain, spectral_radius
 
@@ -60,7 +61,7 @@ def predict(spec: FormationSpec, target: FloatArray) -> Predicted:
         return _law_only(spec, model, target)
     loop = model_loop(model, target)
     dt, delay, sigma = spec.run.dt, spec.delay.steps, spec.noise.position_sigma
-    plant = spec.robot.sampled_plant(dt)  # None: the single integrator's loop (the unicycle's, linearised)
+    plant = robot_of(spec).sampled_plant(dt)  # None: the single integrator's loop (the unicycle's, linearised)
     rho = spectral_radius(loop, dt, delay, plant)
     stable = rho < 1.0
     rms = 0.0 if sigma == 0.0 else (sigma * noise_gain(loop, dt, delay, plant) if stable else math.inf)
@@ -77,9 +78,9 @@ def predict(spec: FormationSpec, target: FloatArray) -> Predicted:
 
 def _law_only(spec: FormationSpec, model: FormationModel, target: FloatArray) -> Predicted:
     """What the law's own linearisation predicts (the undelayed sampled loop only)."""
-    lin = spec.law.linearisation(model, target)
+    lin = law_of(spec).linearisation(model, target)
     if lin is None or spec.delay.steps != 0:
         return Predicted(None, None, None, None, None, None)
-    r = spec.robot.rates(lin.F, lin.trivial, spec.run.dt)
+    r = robot_of(spec).rates(lin.F, lin.trivial, spec.run.dt)
     rho = float(np.exp(-r.discrete * spec.run.dt)) if np.isfinite(r.discrete) else 0.0
     return Predicted(r.discrete, rho, rho < 1.0, None, None, None)

@@ -46,6 +46,7 @@ from formation.analysis import Analysis
 from formation.metrics import orientation_errors_deg
 from formation.model import compile_model
 from formation.outputs import atomic_output, atomic_write_bytes
+from formation.plugins import robot_of
 from formation.spec import FormationSpec
 from formation.stability import (
     critical_delay,
@@ -814,7 +815,7 @@ def write_report(directory: Path, spec: FormationSpec, analysis: Analysis, invoc
     ]
     if rows:
         lines += noise_section(rows, spec, b, directory)
-        if spec.robot.sampled_plant(spec.run.dt) is None:
+        if robot_of(spec).sampled_plant(spec.run.dt) is None:
             lines += delay_section(rows, spec, analysis, b, directory)
         else:
             lines += ["## 2. Delay and stability", "",

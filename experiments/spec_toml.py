@@ -10,7 +10,8 @@ from __future__ import annotations
 import json
 from collections.abc import Sequence
 
-from formation.law import LAWS, law_values
+from formation.law import LAWS
+from formation.plugins import law_values
 from formation.spec import FormationSpec
 
 

@@ -15,6 +15,7 @@ The public API (imported on first use, so ``import formation`` stays cheap)::
     formation.load_spec(path)  formation.simulate(spec)  formation.register_law(id, cls)
     formation.check_law(name)  formation.list_laws()     formation.Law  formation.Parameter
     formation.register_dynamics(id, cls)  formation.list_dynamics()  formation.Dynamics
+    formation.with_law(spec, name, **parameters)  formation.with_dynamics(spec, name, **parameters)
 """
 
 from __future__ import annotations
@@ -27,7 +28,8 @@ _API = {
     "load_spec": "formation.api", "parse_spec": "formation.api", "simulate": "formation.api",
     "Simulation": "formation.api", "register_law": "formation.api", "check_law": "formation.api",
     "list_laws": "formation.api", "Law": "formation.law", "Parameter": "formation.registry",
-    "register_dynamics": "formation.dynamics", "list_dynamics": "formation.api", "Dynamics": "formation.dynamics",
+    "register_dynamics": "formation.plugins", "with_law": "formation.plugins",
+    "with_dynamics": "formation.plugins", "list_dynamics": "formation.api", "Dynamics": "formation.dynamics",
 }
 
 

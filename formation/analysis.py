@@ -29,13 +29,12 @@ from numpy.typing import NDArray
 from formation.errors import SpecError
 from formation.frames import rotation_angle_deg
 from formation.model import FormationModel, compile_model, realise_target
-from formation.spec import FormationSpec, load_spec
+from formation.plugins import law_of, load_spec, robot_of
+from formation.spec import FormationSpec
 from formation.theory import Rates
 
 FloatArray = NDArray[np.float64]
 
-#: Above this many degrees of freedom the paper's (incorrect) rate is not computed for comparison.
-PAPER_RATE_MAX_DOF = 600
 #: ``formation check`` lists the target positions of at most this many agents.
 REPORT_MAX_AGENTS = 20
 
@@ -103,11 +102,11 @@ def predicted_rates(model: FormationModel, target: FloatArray) -> tuple[Rates, s
     (:meth:`formation.dynamics.Dynamics.rates`), and the formula of its ``F`` (NaN rates when the
     law gives no linearisation)."""
     spec = model.spec
-    lin = spec.law.linearisation(model, target)
+    lin = law_of(spec).linearisation(model, target)
     if lin is None:
         nan = float("nan")
         return Rates(np.zeros(0), 0, 0, nan, nan, nan, nan, None), ""
-    r = spec.robot.rates(lin.F, lin.trivial, spec.run.dt, lin.paper)
+    r = robot_of(spec).rates(lin.F, lin.trivial, spec.run.dt, lin.paper)
     return r, lin.formula
 
 
@@ -123,7 +122,7 @@ def analyse(spec: FormationSpec, seed: int = 0) -> Analysis:
     r, formula = predicted_rates(model, t.target)
     if spec.run.dt >= r.dt_max:
         warnings.append(f"dt = {spec.run.dt} s >= dt_max = {r.dt_max:.4g} s: the sampled loop is unstable")
-    law = spec.law
+    law = law_of(spec)
     robot = model.robot
     if robot.turns and not law.frame_invariant:
         turning = ", ".join(str(int(model.ids[r])) for r in robot.turning_rows)
@@ -187,12 +186,12 @@ def format_report(a: Analysis) -> str:
     else:
         lines.append("orientation     not controlled (shape only): the final orientation is arbitrary")
     lines.insert(1, f"law             {spec.control.law}" + "".join(
-        f", {k} = {v:g}" for k, v in spec.law.values.items()))
-    lines.insert(2, f"dynamics        {spec.robot.describe()}")
+        f", {k} = {v:g}" for k, v in law_of(spec).values.items()))
+    lines.insert(2, f"dynamics        {robot_of(spec).describe()}")
     if a.rate_formula:
         lines.append(
             f"rate            predicted local rate {r.continuous:.6g} 1/s = "
-            f"{spec.robot.rate_expression(a.rate_formula)}; sampled at dt = {spec.run.dt}: {r.discrete:.6g} 1/s"
+            f"{robot_of(spec).rate_expression(a.rate_formula)}; sampled at dt = {spec.run.dt}: {r.discrete:.6g} 1/s"
         )
     else:
         lines.append(f"rate            law {spec.control.law!r} gives no linearisation: no predicted rate")
@@ -200,7 +199,7 @@ def format_report(a: Analysis) -> str:
         lines.append(f"                paper's Theorem 3 expression lambda_min+(R^T R + L_o x I) = {r.paper:.6g} 1/s "
                      "(drops the factor 2 of de/dp = 2R)")
     if a.rate_formula:
-        bound = "min(2/k_v, 2/lambda_max)" if spec.robot.sampled_plant(spec.run.dt) is not None else "2/lambda_max"
+        bound = "min(2/k_v, 2/lambda_max)" if robot_of(spec).sampled_plant(spec.run.dt) is not None else "2/lambda_max"
         lines.append(f"sampling        stable for dt < {bound} = {r.dt_max:.4g} s")
     lines.extend(f"warning         {w}" for w in a.warnings)
     lines.append("result          well posed")

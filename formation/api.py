@@ -7,7 +7,7 @@
     result.summary["converged"], result.trajectory.p  # summary.json's content, (T, n, d) positions
 
     formation.register_law("my-law", MyLaw)           # a formation.law.Law subclass
-    result = formation.simulate(spec.with_law("my-law"))
+    result = formation.simulate(formation.with_law(spec, "my-law"))
     formation.check_law("my-law").ok                  # the conformance checks of `formation check-law`
 
 Running distributed is the adapters' business: ``coordinator.launcher.run_distributed``.
@@ -27,10 +27,11 @@ from numpy.typing import NDArray
 
 from formation.analysis import Analysis
 from formation.errors import SpecError
-from formation.law import LAWS, register_law
+from formation.law import LAWS
 from formation.law_check import LawReport, check_law
+from formation.plugins import load_spec, parse_spec, register_law
 from formation.reference import Trajectory
-from formation.spec import FormationSpec, load_spec, parse_spec
+from formation.spec import FormationSpec
 
 __all__ = ["Simulation", "check_law", "list_dynamics", "list_laws", "load_spec", "parse_spec", "register_law",
            "simulate"]

@@ -13,6 +13,7 @@ import numpy as np
 from formation.analysis import load_checked_spec
 from formation.errors import UsageError
 from formation.outputs import prepare_out_dir, write_spec_copy, write_summary, write_trajectory
+from formation.plugins import robot_of
 
 
 def register(sub: Any) -> None:
@@ -127,7 +128,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     traj, summary = result.trajectory, result.summary
     summary["spec_path"] = str(Path(args.spec).resolve())
     write_spec_copy(out, args.spec)
-    write_trajectory(out, traj.t, traj.p, model.ids, spec.robot.state_outputs(traj.state))
+    write_trajectory(out, traj.t, traj.p, model.ids, robot_of(spec).state_outputs(traj.state))
     if record is not None:
         record(spec, analysis, traj, out)
     write_summary(out, summary)

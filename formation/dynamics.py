@@ -36,7 +36,7 @@ from __future__ import annotations
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from functools import cached_property, lru_cache
+from functools import cached_property
 from typing import TYPE_CHECKING, ClassVar
 
 import numpy as np
@@ -46,8 +46,7 @@ from formation.frames import heading_frame, heading_frames
 from formation.registry import Plugin, Registry
 
 if TYPE_CHECKING:  # the theory pulls in scipy: an agent process never needs it
-    from formation.model import FormationModel
-    from formation.spec import DynamicsSpec
+    from formation.layout import Layout
     from formation.theory import Rates
 
 FloatArray = NDArray[np.float64]
@@ -144,20 +143,6 @@ for _id, _target in (("single-integrator", "formation.robots.single_integrator:S
     DYNAMICS.register(_id, _target)
 
 
-def register_dynamics(id: str, entry_point: str | type[Dynamics], *, override: bool = False) -> None:
-    """Register a robot model under ``id`` in this process (``"module:Class"`` or the class); a
-    distributed run names it by dotted path or file instead (see :func:`formation.law.register_law`)."""
-    DYNAMICS.register(id, entry_point, override=override)
-    make_dynamics.cache_clear()
-
-
-@lru_cache(maxsize=64)
-def make_dynamics(spec: DynamicsSpec) -> Dynamics:
-    """The model of a validated ``[dynamics]`` section (cached: models are immutable)."""
-    cls = DYNAMICS.resolve(spec.model, "dynamics.model")[1]
-    return cls(dict(spec.parameters), path="dynamics", name=spec.model)
-
-
 @dataclass(frozen=True)
 class BoundDynamics:
     """A model bound to a formation: ``frames0`` (n, d, d) the frames at tick 0, ``turning`` (n,)
@@ -217,11 +202,10 @@ class BoundDynamics:
         return self.dynamics.floats(positions, state, commands, frames, self.dt, self.max_speed, frozen)
 
 
-def bind_dynamics(model: FormationModel) -> BoundDynamics:
-    """The spec's model bound to ``model`` (frames, which agents turn, initial state)."""
+def bind_dynamics(model: Layout, robot: Dynamics) -> BoundDynamics:
+    """``robot`` bound to ``model`` (frames, which agents turn, initial state)."""
     spec = model.spec
-    robot = spec.robot
-    compass = spec.compass_agent_ids
+    compass = model.compass
     turning = np.array([robot.heading and int(i) not in compass for i in model.ids], dtype=bool)
     headings = model.headings if robot.heading else None
     initial = np.asarray(robot.initial_state(model.positions0, headings), dtype=np.float64).reshape(model.n, -1)

@@ -6,8 +6,11 @@ the core looks it up here by entry-point group:
 * ``formation.commands``: ``register(subparsers)`` functions adding subcommands to the
   ``formation`` command line (``formation run``, ``formation view``, ...), called in the order
   of their entry-point names (``10-distributed``, ``20-agent``, ...: the ``--help`` order);
-* ``formation.recorders``: writers of ``recording.rrd``; ``reference`` is called as
-  ``record(spec, analysis, trajectory, out_dir)`` by ``formation simulate``.
+* ``formation.recorders``: what the recording adds to a run. ``reference`` writes
+  ``recording.rrd`` of a trajectory, called as ``record(spec, analysis, trajectory, out_dir)`` by
+  ``formation simulate``; ``viewer`` starts a live viewer, ``viewer(grpc_port) -> (process, url)``
+  (``formation run --spawn``); ``salvage`` finishes an unfinished ``recording.rrd``,
+  ``salvage(out_dir, who)`` (after ``formation run``).
 
 An extension that is declared but cannot be imported (a missing dependency such as rerun-sdk)
 is an error that names the missing module, never a silently skipped feature.

@@ -49,17 +49,17 @@ from __future__ import annotations
 from abc import ABC, abstractmethod
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from functools import lru_cache
+from functools import cached_property
 from typing import TYPE_CHECKING, Any, ClassVar, Literal
 
 import numpy as np
 from numpy.typing import NDArray
 
-from formation.registry import Parameter, Plugin, Registry
+from formation.registry import Plugin, Registry
 
 if TYPE_CHECKING:
-    from formation.model import FormationModel
-    from formation.spec import ControlSpec, FormationSpec
+    from formation.layout import Layout
+    from formation.spec import FormationSpec
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
@@ -133,7 +133,7 @@ class Law(Plugin, ABC):
         return 0
 
     @abstractmethod
-    def tables(self, model: FormationModel, target: FloatArray | None) -> Tables:
+    def tables(self, model: Layout, target: FloatArray | None) -> Tables:
         """The constant per-agent data for ``model`` (``target`` (n, d) if :attr:`needs_target`)."""
 
     def initial_exchange(self, tables: Tables, lengths: IntArray) -> FloatArray:
@@ -152,7 +152,17 @@ class Law(Plugin, ABC):
               neighbour_exchange: Sequence[Exchange]) -> tuple[list[float], Exchange]:
         """One agent's command (d floats, m/s, own frame) and next exchange, on plain floats."""
 
-    def linearisation(self, model: FormationModel, target: FloatArray) -> Linearisation | None:
+    @cached_property
+    def shape_gain(self) -> float:
+        """``k_s`` (1/s), for a law with a ``shape_gain`` parameter (validated when the law was made)."""
+        return float(self.values["shape_gain"])
+
+    @cached_property
+    def orientation_gain(self) -> float:
+        """``k_o`` (1/s), for a law with an ``orientation_gain`` parameter."""
+        return float(self.values["orientation_gain"])
+
+    def linearisation(self, model: Layout, target: FloatArray) -> Linearisation | None:
         """The loop linearised at ``target`` (None: the law gives no rate)."""
         return None
 
@@ -171,30 +181,6 @@ for _id, _target in (("sun2017", "formation.laws.sun2017:Sun2017"),
                      ("bearing", "formation.laws.bearing:Bearing"),
                      ("orientation-alignment", "formation.laws.orientation_alignment:OrientationAlignment")):
     LAWS.register(_id, _target)
-
-
-def register_law(id: str, entry_point: str | type[Law], *, override: bool = False) -> None:
-    """Register a law under ``id`` in this process (``"module:Class"`` or the class).
-
-    Registration is per process: a distributed run starts new processes, so a law used there is
-    named in the spec by its dotted path or file, or installed as an entry point.
-    """
-    LAWS.register(id, entry_point, override=override)
-    make_law.cache_clear()
-
-
-def law_values(control: ControlSpec, parameters: Sequence[Parameter]) -> dict[str, Any]:
-    """The raw values of ``parameters`` in ``control`` (common gains from its fields)."""
-    extra = dict(control.parameters)
-    return {p.name: getattr(control, p.name) if p.name in COMMON_GAINS else extra.get(p.name, p.default)
-            for p in parameters}
-
-
-@lru_cache(maxsize=64)
-def make_law(control: ControlSpec) -> Law:
-    """The law of a validated ``[control]`` section (cached: laws are immutable)."""
-    cls = LAWS.resolve(control.law, "control.law")[1]
-    return cls(law_values(control, cls.parameters), path="control", name=control.law)
 
 
 @dataclass(frozen=True)
@@ -252,15 +238,11 @@ class BoundLaw:
                         tuple(float(x) for x in self.initial[i, :n_len]), neighbours)
 
 
-def bind_law(model: FormationModel, target: FloatArray | None = None, law: Law | None = None) -> BoundLaw:
-    """Bind ``law`` (default: the spec's) to ``model``.
-
-    A law that needs the target gets ``target`` (n, d), or else the realised target of the spec
-    (:attr:`formation.model.FormationModel.realised`: imports scipy, computed once per model).
-    """
-    law = law if law is not None else make_law(model.spec.control)
+def bind_law(model: Layout, law: Law, target: FloatArray | None = None) -> BoundLaw:
+    """Bind ``law`` to ``model``; a law that :attr:`~Law.needs_target` gets ``target`` (n, d), the
+    realised target of the spec (:attr:`formation.model.FormationModel.realised`)."""
     if law.needs_target and target is None:
-        target = model.realised.target
+        raise ValueError(f"law {law.name!r} needs the realised target")
     tables = law.tables(model, target if law.needs_target else None)
     degrees = model.degrees
     lengths = np.array([law.exchange_length(int(k), model.d) for k in degrees], dtype=np.int64)

@@ -36,7 +36,7 @@ from formation.errors import SpecError
 from formation.frames import random_rotation
 from formation.law import LAWS, BoundLaw, Law, Tables, bind_law
 from formation.model import FormationModel, compile_model
-from formation.spec import parse_spec
+from formation.plugins import parse_spec
 
 FloatArray = NDArray[np.float64]
 
@@ -162,7 +162,7 @@ def _check_forms(report: LawReport, law: Law, name: str, fresh: Callable[[], Law
         for seed in range(SEEDS):
             model, target = random_formation(name, d, seed)
             rng = np.random.default_rng([seed, d, 1])
-            bound = bind_law(model, target, law)
+            bound = bind_law(model, law, target if law.needs_target else None)
             z, own, neighbour = _inputs(bound, model, rng)
             where = f"{d}-D formation {seed}"
             try:
@@ -221,7 +221,7 @@ def _check_forms(report: LawReport, law: Law, name: str, fresh: Callable[[], Law
                                                f"valid = False) change the result of agent {int(model.ids[bad])} "
                                                f"({where}): a padded slot must contribute exactly nothing; mask the "
                                                "slot's term with `valid` (or make it vanish at zero)")
-            other = bind_law(model, target, fresh())
+            other = bind_law(model, fresh(), target if law.needs_target else None)
             u2, x2 = other.command(z, own, neighbour)
             if not (np.array_equal(u2, u) and np.array_equal(x2, nxt)):
                 failures.setdefault("determinism", f"a second law made from the same name gives other numbers on the "

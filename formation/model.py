@@ -1,34 +1,22 @@
-"""The compiled formation: the spec turned into the arrays every backend computes with, and its
-realised target (:func:`realise_target`: the well-posedness checks of ``formation check`` and a
-configuration meeting every distance and orientation constraint, ``FormationModel.realised``).
-
-Agents are indexed ``0..n-1`` in ascending id order. Neighbour tables are padded to the
-largest degree ``K``; a padded slot points at the agent itself with desired distance 0 and no
-orientation target, so it contributes exactly ``0.0`` to the control law (``e = 0``, ``z = 0``).
-The slots of agent ``i`` list its neighbours in ascending id order, the order in which the
-agent process draws its noise and loss numbers.
+"""The compiled formation: a :class:`~formation.layout.Layout` with its plug-ins bound (the law,
+the robot model) and its realised target (:func:`realise_target`: the well-posedness checks of
+``formation check`` and a configuration meeting every distance and orientation constraint,
+``FormationModel.realised``). :func:`compile_model` is the one place where a spec's plug-ins are
+resolved (:func:`formation.plugins.plugins_of`) and bound.
 """
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from functools import cached_property
-from typing import TYPE_CHECKING
 
 import numpy as np
-from numpy.typing import NDArray
 
+from formation.dynamics import BoundDynamics, bind_dynamics
 from formation.errors import IllPosedError
-from formation.frames import (
-    STREAM_FRAME,
-    agent_rng,
-    heading_frame,
-    random_angle_deg,
-    random_rotation,
-    rotation_2d,
-    rotation_rpy,
-)
+from formation.law import AgentLaw, BoundLaw, bind_law
+from formation.layout import BoolArray, FloatArray, IntArray, Layout, lay_out
+from formation.plugins import plugins_of
 from formation.rigidity import (
     degeneracy_tolerance,
     generic_rank,
@@ -39,13 +27,8 @@ from formation.rigidity import (
 )
 from formation.spec import FormationSpec
 
-if TYPE_CHECKING:
-    from formation.dynamics import BoundDynamics
-    from formation.law import AgentLaw, BoundLaw
-
-FloatArray = NDArray[np.float64]
-IntArray = NDArray[np.int64]
-BoolArray = NDArray[np.bool_]
+__all__ = ["BoolArray", "FloatArray", "FormationModel", "IntArray", "Neighbourhood", "RealisedTarget",
+           "compile_model", "realise_target"]
 
 #: Relative tolerance (times the largest distance) below which constraints count as met.
 REALISATION_TOL = 1e-9
@@ -53,73 +36,23 @@ REALISATION_TOL = 1e-9
 
 @dataclass(frozen=True)
 class Neighbourhood:
-    """What agent ``agent_id`` is told about its own constraints (local data only).
-
-    ``ids`` (k,) neighbour ids ascending; ``distance_sq`` (k,) desired squared distances;
-    ``desired`` (k, d) desired ``p_j - p_i`` as given in the spec's world frame (zero where
-    ``oriented`` is false); ``oriented`` (k,) whether the edge carries an orientation constraint;
-    ``law`` the spec's control law with this agent's constant data and exchange layout.
+    """What agent ``agent_id`` is told about its own constraints (local data only): ``ids`` its
+    neighbours, ascending (its slot order), and ``law`` the spec's control law with this agent's
+    constant data (desired distances, desired vectors of its orientation edges) and exchange layout.
     """
 
     agent_id: int
     ids: tuple[int, ...]
-    distance_sq: FloatArray
-    desired: FloatArray
-    oriented: BoolArray
     law: AgentLaw
 
 
 @dataclass(frozen=True)
-class FormationModel:
-    """Arrays of one formation. Shapes: n agents, m edges, mo orientation edges, d dims, K slots."""
-
-    spec: FormationSpec
-    ids: IntArray  # (n,)
-    positions0: FloatArray  # (n, d) initial world positions
-    edges: IntArray  # (m, 2) agent indices
-    distances: FloatArray  # (m,)
-    orient_edges: IntArray  # (mo, 2) agent indices, vector = p[:,1] - p[:,0]
-    orient_vectors: FloatArray  # (mo, d)
-    frames: FloatArray  # (n, d, d) local axes in world coordinates (R_i); Q_i = R_i.T
-    slot_index: IntArray  # (n, K) neighbour index per slot (self for padding)
-    slot_valid: BoolArray  # (n, K)
-    slot_distance_sq: FloatArray  # (n, K)
-    slot_desired: FloatArray  # (n, K, d)
-    slot_oriented: BoolArray  # (n, K)
-    headings: FloatArray | None = None  # (n,) initial headings (rad) under a model with a heading
-
-    @property
-    def n(self) -> int:
-        return int(self.ids.shape[0])
-
-    @property
-    def d(self) -> int:
-        return int(self.positions0.shape[1])
-
-    def index_of(self, agent_id: int) -> int:
-        """Row of ``agent_id`` in every ``(n, ...)`` array."""
-        hits = np.flatnonzero(self.ids == agent_id)
-        if hits.size == 0:
-            raise KeyError(agent_id)
-        return int(hits[0])
-
-    def neighbour_ids(self, agent_id: int) -> tuple[int, ...]:
-        """The neighbours of ``agent_id``, ascending (its slot order)."""
-        i = self.index_of(agent_id)
-        return tuple(int(self.ids[j]) for j in self.slot_index[i][self.slot_valid[i]])
+class FormationModel(Layout):
+    """A layout with the spec's plug-ins bound: built by :func:`compile_model`."""
 
     def neighbourhood(self, agent_id: int) -> Neighbourhood:
         """The local constraint data of one agent, unpadded (binds the law: see :attr:`law`)."""
-        i = self.index_of(agent_id)
-        valid = self.slot_valid[i]
-        return Neighbourhood(
-            agent_id=agent_id,
-            ids=self.neighbour_ids(agent_id),
-            distance_sq=self.slot_distance_sq[i][valid].copy(),
-            desired=self.slot_desired[i][valid].copy(),
-            oriented=self.slot_oriented[i][valid].copy(),
-            law=self.law.agent(i),
-        )
+        return Neighbourhood(agent_id, self.neighbour_ids(agent_id), self.law.agent(self.index_of(agent_id)))
 
     @cached_property
     def realised(self) -> RealisedTarget:
@@ -129,123 +62,27 @@ class FormationModel:
 
     @cached_property
     def law(self) -> BoundLaw:
-        """The spec's control law bound to this formation (:func:`formation.law.bind_law`)."""
-        from formation.law import bind_law
-
-        return bind_law(self)
+        """The spec's control law bound to this formation (:func:`formation.law.bind_law`; a law
+        that needs the target gets :attr:`realised`)."""
+        law = plugins_of(self.spec).law
+        return bind_law(self, law, self.realised.target if law.needs_target else None)
 
     @cached_property
     def robot(self) -> BoundDynamics:
         """The spec's robot model bound to this formation (:func:`formation.dynamics.bind_dynamics`)."""
-        from formation.dynamics import bind_dynamics
+        return bind_dynamics(self, plugins_of(self.spec).robot)
 
-        return bind_dynamics(self)
-
-    @property
-    def degrees(self) -> IntArray:
-        """Number of neighbours of each agent, shape (n,)."""
-        out: IntArray = self.slot_valid.sum(axis=1).astype(np.int64)
-        return out
-
-
-def resolve_headings(spec: FormationSpec) -> FloatArray | None:
-    """Initial headings (n,) rad in ascending id order under a model with a heading, else None.
-
-    ``heading_deg`` where given. Otherwise: for an agent without a compass under the spec's law,
-    whose frame is its heading, the angle of its frame (``frame_deg``, or the random frame it
-    would get under the single integrator: the same draw); for an agent with a compass, 0 (along
-    the world x axis).
-    """
-    if not spec.robot.heading:
-        return None
-    compass = spec.compass_agent_ids
-    out = np.empty(len(spec.agents))
-    for row, agent_id in enumerate(spec.ids):
-        a = spec.agent(agent_id)
-        if a.heading_deg is not None:
-            deg = a.heading_deg
-        elif agent_id in compass:
-            deg = 0.0
-        elif a.frame_deg is not None:
-            deg = a.frame_deg
-        else:
-            deg = random_angle_deg(agent_rng(spec.run.seed, agent_id, STREAM_FRAME))
-        out[row] = math.radians(deg)
-    return out
-
-
-def resolve_frames(spec: FormationSpec, headings: FloatArray | None = None) -> FloatArray:
-    """Local frames ``R_i`` (n, d, d) in ascending id order (at tick 0).
-
-    Given frames are used as they are; a missing frame is the identity for an agent that needs a
-    compass under the spec's law (the orientation agents for the paper's law: Assumption 1) and a
-    uniformly random rotation drawn from ``agent_rng(seed, id, STREAM_FRAME)`` for every other agent.
-    Under a model with a heading (``headings`` (n,) rad, :func:`resolve_headings`) the frame of an
-    agent without a compass is its body frame (:func:`formation.frames.heading_frame`).
-    """
-    d = spec.dimension
-    oriented = spec.compass_agent_ids
-    out = np.empty((len(spec.agents), d, d))
-    for row, agent_id in enumerate(spec.ids):
-        a = spec.agent(agent_id)
-        if headings is not None and agent_id not in oriented:
-            out[row] = heading_frame(float(headings[row]))
-        elif d == 2 and a.frame_deg is not None:
-            out[row] = rotation_2d(a.frame_deg)
-        elif d == 3 and a.frame_rpy_deg is not None:
-            out[row] = rotation_rpy(*a.frame_rpy_deg)
-        elif agent_id in oriented:
-            out[row] = np.eye(d)
-        else:
-            out[row] = random_rotation(d, agent_rng(spec.run.seed, agent_id, STREAM_FRAME))
-    return out
 
 
 def compile_model(spec: FormationSpec) -> FormationModel:
-    """Build the arrays of ``spec`` (no validation beyond what :mod:`formation.spec` did)."""
-    ids = np.array(spec.ids, dtype=np.int64)
-    n, d = len(ids), spec.dimension
-    index = {int(agent_id): k for k, agent_id in enumerate(ids)}
-    positions0 = np.array([spec.agent(int(i)).position for i in ids], dtype=np.float64).reshape(n, d)
-    edges = np.array([[index[e.agents[0]], index[e.agents[1]]] for e in spec.edges], dtype=np.int64)
-    distances = np.array([e.distance for e in spec.edges], dtype=np.float64)
-    orient_edges = np.array([[index[o.agents[0]], index[o.agents[1]]] for o in spec.orientation],
-                            dtype=np.int64).reshape(-1, 2)
-    orient_vectors = np.array([o.vector for o in spec.orientation], dtype=np.float64).reshape(-1, d)
-
-    # neighbour tables
-    neighbours: list[dict[int, tuple[float, FloatArray | None]]] = [{} for _ in range(n)]
-    for (a, b), dist in zip(edges, distances, strict=True):
-        neighbours[a][int(b)] = (float(dist) ** 2, None)
-        neighbours[b][int(a)] = (float(dist) ** 2, None)
-    for (a, b), vec in zip(orient_edges, orient_vectors, strict=True):
-        neighbours[a][int(b)] = (neighbours[a][int(b)][0], vec)
-        neighbours[b][int(a)] = (neighbours[b][int(a)][0], -vec)
-    K = max(len(nb) for nb in neighbours)
-    slot_index = np.repeat(np.arange(n, dtype=np.int64)[:, None], K, axis=1)
-    slot_valid = np.zeros((n, K), dtype=bool)
-    slot_d2 = np.zeros((n, K))
-    slot_desired = np.zeros((n, K, d))
-    slot_oriented = np.zeros((n, K), dtype=bool)
-    for i, nb in enumerate(neighbours):
-        for s, j in enumerate(sorted(nb)):  # index order == id order
-            d2, maybe_vec = nb[j]
-            slot_index[i, s] = j
-            slot_valid[i, s] = True
-            slot_d2[i, s] = d2
-            if maybe_vec is not None:
-                slot_desired[i, s] = maybe_vec
-                slot_oriented[i, s] = True
-    headings = resolve_headings(spec)
-    return FormationModel(
-        spec=spec, ids=ids, positions0=positions0, edges=edges, distances=distances,
-        orient_edges=orient_edges, orient_vectors=orient_vectors, frames=resolve_frames(spec, headings),
-        slot_index=slot_index, slot_valid=slot_valid, slot_distance_sq=slot_d2,
-        slot_desired=slot_desired, slot_oriented=slot_oriented, headings=headings,
-    )
+    """Check ``spec`` (:func:`formation.plugins.validate_spec`: a :class:`SpecError` otherwise)
+    and build its arrays; the law and the robot model are bound on first use."""
+    plugins = plugins_of(spec)
+    layout = lay_out(spec, plugins.compass, plugins.robot.heading)
+    return FormationModel(**{f: getattr(layout, f) for f in layout.__dataclass_fields__})
 
 
-def _orientation_checks(model: FormationModel) -> tuple[int, int, bool]:
+def _orientation_checks(model: Layout) -> tuple[int, int, bool]:
     spec, d = model.spec, model.d
     mo = model.orient_edges.shape[0]
     agents = len(spec.orientation_agent_ids)
@@ -292,7 +129,7 @@ class RealisedTarget:
     warnings: tuple[str, ...]
 
 
-def realise_target(model: FormationModel, seed: int = 0) -> RealisedTarget:
+def realise_target(model: Layout, seed: int = 0) -> RealisedTarget:
     """Check that the formation is well posed and realise its target (what ``formation check``
     prints); a deterministic function of the spec (``seed`` drives the generic-rank test and the
     realisation's restarts). Raises :class:`IllPosedError`.

@@ -79,12 +79,6 @@ class Parameter:
         """``value`` checked against ``kind`` (a one-line :class:`SpecError` at ``path`` otherwise)."""
         return _CHECKS[self.kind](value, path)
 
-    def describe(self) -> str:
-        """``name = default  [unit]  doc`` for listings."""
-        unit = f"  [{self.unit}]" if self.unit else ""
-        return f"{self.name} = {self.default!r}{unit}  {self.doc}".rstrip()
-
-
 def validate_parameters(parameters: Sequence[Parameter], given: Mapping[str, Any], path: str) -> dict[str, Value]:
     """The values of ``parameters`` (declaration order, defaults filled in) from ``given``.
 

@@ -1,10 +1,13 @@
 """Formation spec files: frozen, typed records parsed and validated once at the boundary.
 
-A spec is a TOML file (read with the standard library's :mod:`tomllib`); see the README for the
-format. :func:`load_spec` reads a file, :func:`parse_spec` validates an already-decoded mapping.
-Both raise :class:`~formation.errors.SpecError` naming the field, the bad value and what was
-expected. Geometric well-posedness (rigidity, realisability, orientation edges) is checked by
-:func:`formation.analysis.analyse`, which needs numerics; this module checks structure and types.
+A spec is pure data: this module knows no plug-in. It reads a TOML file (the standard library's
+:mod:`tomllib`; :func:`read_document`) and checks the structure, types and ranges of every
+section (:func:`parse_document`); the ``[control]`` and ``[dynamics]`` tables, whose keys depend on
+the law and the robot model they name, are handed to a :class:`PluginSections` (the one
+implementation is :mod:`formation.plugins`, where ``load_spec`` and ``parse_spec`` live). Errors
+are :class:`~formation.errors.SpecError` s naming the field, the bad value and what was expected.
+Geometric well-posedness (rigidity, realisability, orientation edges) is checked by
+:func:`formation.analysis.analyse`, which needs numerics.
 
 Units: positions and distances in metres (any consistent length unit), times in seconds, angles
 in degrees.
@@ -17,17 +20,18 @@ import tomllib
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Literal
+from typing import Any, Literal, Protocol, get_args
 
 from formation import validation
 from formation.errors import SpecError
 
-if TYPE_CHECKING:
-    from formation.dynamics import Dynamics
-    from formation.law import Law
-
+#: How a run is timed: ``lockstep`` (every agent answers every tick) or ``realtime`` (a fixed period).
 Mode = Literal["lockstep", "realtime"]
+#: The modes, in the order the CLI lists them.
+MODES: tuple[Mode, ...] = get_args(Mode)
+#: What a run does when an agent process is lost.
 AgentLossPolicy = Literal["abort", "freeze"]
+AGENT_LOSS_POLICIES: tuple[AgentLossPolicy, ...] = get_args(AgentLossPolicy)
 
 #: Upper bound on the number of agents, so a typo cannot ask for a billion processes.
 MAX_AGENTS = 10_000
@@ -175,26 +179,6 @@ class FormationSpec:
         """Ids of the agents that appear in an orientation constraint."""
         return frozenset(i for o in self.orientation for i in o.agents)
 
-    @property
-    def law(self) -> Law:
-        """The control law of ``[control]`` with its parameters."""
-        from formation.law import make_law
-
-        return make_law(self.control)
-
-    @property
-    def robot(self) -> Dynamics:
-        """The robot model of ``[dynamics]`` with its parameters."""
-        from formation.dynamics import make_dynamics
-
-        return make_dynamics(self.dynamics)
-
-    @property
-    def compass_agent_ids(self) -> frozenset[int]:
-        """Ids of the agents that need a world-aligned frame under the spec's law (Assumption 1
-        for the paper's law: the orientation agents)."""
-        return self.law.compass_agents(self)
-
     def agent(self, agent_id: int) -> AgentSpec:
         """The agent with id ``agent_id``; :class:`KeyError` if there is none."""
         for a in self.agents:
@@ -202,36 +186,11 @@ class FormationSpec:
                 return a
         raise KeyError(agent_id)
 
-    def with_law(self, law: str, **parameters: Any) -> FormationSpec:
-        """A copy under the control law ``law`` with ``parameters`` (validated as ``[control]``
-        is; the speed limit is kept)."""
-        table: dict[str, Any] = {"law": law, **parameters}
-        if self.control.max_speed is not None:
-            table["max_speed"] = self.control.max_speed
-        try:
-            control = _parse_control(table, Path(self.source).parent if self.source else None)
-        except SpecError as err:
-            raise err.with_source(self.source) if self.source else err from None
-        return self.with_overrides(control=control)
-
-    def with_dynamics(self, model: str, **parameters: Any) -> FormationSpec:
-        """A copy under the robot model ``model`` with ``parameters`` (validated as ``[dynamics]``
-        is). Initial headings are dropped when the new model has none."""
-        try:
-            dynamics = _parse_dynamics({"model": model, **parameters},
-                                       Path(self.source).parent if self.source else None)
-        except SpecError as err:
-            raise err.with_source(self.source) if self.source else err from None
-        from formation.dynamics import make_dynamics
-
-        agents = self.agents
-        if not make_dynamics(dynamics).heading:
-            agents = tuple(replace(a, heading_deg=None) for a in agents)
-        return self.with_overrides(dynamics=dynamics, agents=agents)
-
     def with_overrides(self, **sections: Any) -> FormationSpec:
-        """A copy with whole sections replaced, e.g. ``noise=NoiseSpec(0.1)`` (validated again)."""
-        return validate_spec(replace(self, **sections))
+        """A copy with whole sections replaced, e.g. ``noise=NoiseSpec(0.1)``. Pure data: the copy
+        is checked when it is compiled (:func:`formation.model.compile_model`) or by
+        :func:`formation.plugins.validate_spec`."""
+        return replace(self, **sections)
 
 
 # --------------------------------------------------------------------------- parsing helpers
@@ -393,47 +352,6 @@ def _parse_orientation(raw: Any, dimension: int, edges: tuple[EdgeSpec, ...]) ->
     return tuple(out)
 
 
-def _parse_control(t: Mapping[str, Any], relative_to: Path | None) -> ControlSpec:
-    """``[control]``: ``law`` (default ``sun2017``), the law's parameters, ``max_speed``.
-
-    A law given as a ``.py`` path is taken relative to ``relative_to`` (the spec's directory).
-    """
-    from formation.law import COMMON_GAINS, LAWS
-    from formation.registry import validate_parameters
-
-    name, cls = LAWS.resolve(t.get("law", DEFAULT_LAW), "control.law", relative_to)
-    _check_keys(t, ("law", "max_speed", *(p.name for p in cls.parameters)), "control")
-    given = {k: v for k, v in t.items() if k not in ("law", "max_speed")}
-    values = validate_parameters(cls.parameters, given, "control")
-    c = ControlSpec()
-    max_speed = t.get("max_speed")
-    return ControlSpec(
-        shape_gain=float(values.get("shape_gain", c.shape_gain)),
-        orientation_gain=float(values.get("orientation_gain", c.orientation_gain)),
-        max_speed=None if max_speed is None else _positive(max_speed, "control.max_speed"),
-        law=name,
-        parameters=tuple((k, v) for k, v in values.items() if k not in COMMON_GAINS),
-    )
-
-
-def _parse_dynamics(t: Mapping[str, Any], relative_to: Path | None) -> DynamicsSpec:
-    """``[dynamics]``: ``model`` (default ``single-integrator``) and the model's parameters."""
-    from formation.dynamics import DYNAMICS
-    from formation.registry import validate_parameters
-
-    name, cls = DYNAMICS.resolve(t.get("model", DEFAULT_DYNAMICS), "dynamics.model", relative_to)
-    given = {k: v for k, v in t.items() if k != "model"}
-    known = [p.name for p in cls.parameters]
-    for key in given:
-        owners = [] if key in known else [other for other in DYNAMICS.ids() if other != name and key in
-                                          {p.name for p in DYNAMICS.resolve(other, "dynamics.model")[1].parameters}]
-        if owners:
-            raise _fail(f"dynamics.{key}", f"not a parameter of model {name!r} (it is one of {owners[0]!r}: "
-                                           f"set model = {owners[0]!r})")
-    values = validate_parameters(cls.parameters, given, "dynamics")
-    return DynamicsSpec(name, tuple(values.items()))
-
-
 def _parse_run(t: Mapping[str, Any]) -> RunSpec:
     _check_keys(t, ("dt", "duration", "seed", "mode", "on_agent_loss", "tolerance"), "run")
     r = RunSpec()
@@ -444,8 +362,8 @@ def _parse_run(t: Mapping[str, Any]) -> RunSpec:
         dt=_positive(t.get("dt", r.dt), "run.dt"),
         duration=_positive(t.get("duration", r.duration), "run.duration"),
         seed=seed,
-        mode=_choice(t.get("mode", r.mode), ("lockstep", "realtime"), "run.mode"),  # type: ignore[arg-type]
-        on_agent_loss=_choice(t.get("on_agent_loss", r.on_agent_loss), ("abort", "freeze"), "run.on_agent_loss"),  # type: ignore[arg-type]
+        mode=_choice(t.get("mode", r.mode), MODES, "run.mode"),  # type: ignore[arg-type]
+        on_agent_loss=_choice(t.get("on_agent_loss", r.on_agent_loss), AGENT_LOSS_POLICIES, "run.on_agent_loss"),  # type: ignore[arg-type]
         tolerance=_positive(t.get("tolerance", r.tolerance), "run.tolerance"),
     )
     if run.ticks < 1:
@@ -479,7 +397,20 @@ def _parse_loss(t: Mapping[str, Any]) -> LossSpec:
     return LossSpec(p)
 
 
-def parse_spec(doc: Mapping[str, Any], source: str | None = None) -> FormationSpec:
+class PluginSections(Protocol):
+    """What :func:`parse_document` needs of the plug-ins: the ``[control]`` and ``[dynamics]``
+    tables parsed against the law and the robot model they name (``relative_to``: the spec's
+    directory, for a plug-in given as a ``.py`` file), and the cross-field checks of a whole spec.
+    :mod:`formation.plugins` is the implementation."""
+
+    def control(self, table: Mapping[str, Any], relative_to: Path | None) -> ControlSpec: ...
+
+    def dynamics(self, table: Mapping[str, Any], relative_to: Path | None) -> DynamicsSpec: ...
+
+    def check(self, spec: FormationSpec) -> FormationSpec: ...
+
+
+def parse_document(doc: Mapping[str, Any], source: str | None, plugins: PluginSections) -> FormationSpec:
     """Validate a decoded TOML document and return the frozen spec.
 
     Raises :class:`SpecError` (with ``source`` attached) on the first problem found.
@@ -503,14 +434,15 @@ def parse_spec(doc: Mapping[str, Any], source: str | None = None) -> FormationSp
                         f"{len(agents)} agents cannot form a rigid formation in {dimension}-D (need >= {dimension})")
         edges = _parse_edges(doc.get("edges"), {a.id for a in agents})
         orientation = _parse_orientation(doc.get("orientation"), dimension, edges)
+        relative_to = Path(source).parent if source else None
         spec = FormationSpec(
             name=name,
             dimension=dimension,
             agents=agents,
             edges=edges,
             orientation=orientation,
-            control=_parse_control(_table(doc, "control"), Path(source).parent if source else None),
-            dynamics=_parse_dynamics(_table(doc, "dynamics"), Path(source).parent if source else None),
+            control=plugins.control(_table(doc, "control"), relative_to),
+            dynamics=plugins.dynamics(_table(doc, "dynamics"), relative_to),
             run=_parse_run(_table(doc, "run")),
             noise=_parse_noise(_table(doc, "noise")),
             delay=_parse_delay(_table(doc, "delay")),
@@ -518,65 +450,14 @@ def parse_spec(doc: Mapping[str, Any], source: str | None = None) -> FormationSp
             description=description,
             source=source,
         )
-        return validate_spec(spec)
+        return plugins.check(spec)
     except SpecError as err:
         raise err.with_source(source) if source else err from None
 
 
-def validate_spec(spec: FormationSpec) -> FormationSpec:
-    """Cross-field checks that need the whole spec: the law and the robot model exist in the
-    spec's dimension, initial headings are given only to a model with a heading (and not beside
-    the frame of an agent whose frame is its heading), and the agents that need a compass under
-    the law are aligned (Assumption 1 for the paper's law)."""
-    from formation.dynamics import DYNAMICS
-    from formation.law import LAWS
-
-    cls = LAWS.resolve(spec.control.law, "control.law")[1]
-    if spec.dimension not in cls.dimensions:
-        dims = " and ".join(f"{d}-D" for d in cls.dimensions)
-        raise _fail("control.law", f"law {spec.control.law!r} exists in {dims} only, got dimension = {spec.dimension}")
-    robot = DYNAMICS.resolve(spec.dynamics.model, "dynamics.model")[1]
-    if spec.dimension not in robot.dimensions:
-        dims = " and ".join(f"{d}-D" for d in robot.dimensions)
-        raise _fail("dynamics.model", f"model {spec.dynamics.model!r} exists in {dims} only, got dimension = "
-                                      f"{spec.dimension}")
-    law = spec.law
-    compass = law.compass_agents(spec)
-    for k, a in enumerate(spec.agents):
-        if a.heading_deg is None:
-            continue
-        if not robot.heading:
-            raise _fail(f"agents[{k}].heading_deg", f"dynamics.model {spec.dynamics.model!r} has no heading "
-                                                    "(heading_deg is the initial heading of a unicycle)")
-        if a.frame_deg is not None and a.id not in compass:
-            raise _fail(f"agents[{k}].frame_deg",
-                        f"agent {a.id} has no compass, so its frame is its heading under dynamics.model "
-                        f"{spec.dynamics.model!r}: give heading_deg only (got frame_deg = {a.frame_deg}, "
-                        f"heading_deg = {a.heading_deg})")
-    if law.compass == "orientation-agents":
-        who, why = "orientation agent {id}", " (Assumption 1)"
-    else:
-        who, why = "agent {id}", f" (law {spec.control.law!r} needs a compass on every agent)"
-    for k, a in enumerate(spec.agents):
-        if a.id not in compass or a.allow_misaligned:
-            continue
-        if a.frame_deg is not None and a.frame_deg % 360.0 != 0.0:
-            raise _fail(
-                f"agents[{k}].frame_deg",
-                f"{who.format(id=a.id)} must be aligned with the world frame{why}, "
-                f"got {a.frame_deg}; set allow_misaligned = true to study compass errors",
-            )
-        if a.frame_rpy_deg is not None and any(x % 360.0 != 0.0 for x in a.frame_rpy_deg):
-            raise _fail(
-                f"agents[{k}].frame_rpy_deg",
-                f"{who.format(id=a.id)} must be aligned with the world frame{why}, "
-                f"got {list(a.frame_rpy_deg)}; set allow_misaligned = true to study compass errors",
-            )
-    return spec
-
-
-def load_spec(path: str | Path) -> FormationSpec:
-    """Read and validate the spec file at ``path``."""
+def read_document(path: str | Path) -> Mapping[str, Any]:
+    """The decoded TOML document of the spec file at ``path`` (a :class:`SpecError` naming the
+    file when it cannot be read or is not TOML)."""
     p = Path(path)
     source = str(path)
     try:
@@ -588,9 +469,8 @@ def load_spec(path: str | Path) -> FormationSpec:
     except OSError as err:
         raise SpecError("", f"cannot read: {err.strerror}", source) from None
     try:
-        doc = tomllib.loads(data.decode("utf-8"))
+        return tomllib.loads(data.decode("utf-8"))
     except UnicodeDecodeError:
         raise SpecError("", "not UTF-8 text; expected a TOML spec file", source) from None
     except tomllib.TOMLDecodeError as err:
         raise SpecError("", f"invalid TOML: {err}", source) from None
-    return parse_spec(doc, source)

@@ -31,6 +31,9 @@ from formation.rigidity import incidence_matrix, rigidity_matrix, trivial_motion
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 
+#: Above this many degrees of freedom the paper's (incorrect) rate is not computed for comparison.
+PAPER_RATE_MAX_DOF = 600
+
 
 def graph_laplacian(edges: IntArray, n: int) -> FloatArray:
     """``L = H^T H`` (n, n) of the undirected graph ``edges`` (m, 2) of agent indices."""

@@ -31,11 +31,11 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any, Literal, NamedTuple
 
-from agents.controller import LocalController
 from formation.model import FormationModel
 from formation.sensing import Sensor, SensorStreams
 from formation.spec import Mode
 from protocol import codec
+from protocol.controller import LocalController
 from protocol.outage import ROUTER_OUTAGE_GRACE_S, OutageWatch
 from protocol.samples import Samples
 from protocol.telemetry import TelemetryBuffer

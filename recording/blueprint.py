@@ -15,6 +15,7 @@ from __future__ import annotations
 
 from typing import Any
 
+from formation.plugins import robot_of
 from formation.spec import FormationSpec
 from recording import entities as ent
 
@@ -53,7 +54,7 @@ def default_blueprint(spec: FormationSpec, focus_agent: int | None = None) -> An
 
     ``focus_agent`` opens with that agent's perspective tab instead of the world view.
     """
-    robot = spec.robot
+    robot = robot_of(spec)
     return layout(list(spec.ids), spec.dimension, bool(spec.orientation), focus_agent, heading=robot.heading,
                   speed=robot.state_length(spec.dimension) > 0)
 

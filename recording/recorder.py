@@ -23,6 +23,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from formation.analysis import Analysis
+from formation.plugins import robot_of
 from protocol.codec import Event, FlushRequest
 from protocol.telemetry import Telemetry, WorldRows
 from recording import entities as ent
@@ -150,7 +151,7 @@ class RunRecorder:
             rows = _joined([self._pending, rows])
         ready = rows.ticks.size - 1
         if ready > 0:
-            if self.spec.robot.state_is_velocity and rows.s is not None:
+            if robot_of(self.spec).state_is_velocity and rows.s is not None:
                 v = rows.s[:ready]
             else:
                 steps = np.diff(rows.ticks).astype(np.float64)[:, None, None]

@@ -17,7 +17,7 @@ from numpy.typing import NDArray
 from formation.errors import UsageError
 from formation.model import FormationModel, compile_model
 from formation.outputs import SPEC_COPY, SUMMARY, TRAJECTORY
-from formation.spec import load_spec
+from formation.plugins import load_spec
 
 FloatArray = NDArray[np.float64]
 

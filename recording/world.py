@@ -309,23 +309,6 @@ class WorldLog:
         self.rec.send_columns(ent.TRAIL, indexes=idx, columns=self.Lines.columns(
             strips=line_strips(points, np.array(lengths, dtype=np.int64), self.d)).partition(np.full(ends.size, n)))
 
-    def log_agent_stats(self, agent_id: int, ticks: NDArray[np.int64], sim_time: FloatArray,
-                        latency_ms: FloatArray, stale: NDArray[np.int64], lost: NDArray[np.int64],
-                        wall_time: FloatArray | None = None) -> None:
-        """Per-agent series; rows where ``latency_ms`` is NaN get no latency point."""
-        rr, rec = self.rr, self.rec
-        if ticks.size == 0:
-            return
-        idx = time_columns(ticks, sim_time, wall_time)
-        for series, values in ((ent.STALE, stale), (ent.LOST, lost)):
-            rec.send_columns(ent.agent_metric_path(series, agent_id), indexes=idx,
-                             columns=rr.Scalars.columns(scalars=values))
-        ok = np.isfinite(latency_ms)
-        if np.any(ok):
-            lidx = time_columns(ticks[ok], sim_time[ok], None if wall_time is None else wall_time[ok])
-            rec.send_columns(ent.agent_metric_path(ent.LATENCY, agent_id), indexes=lidx,
-                             columns=rr.Scalars.columns(scalars=latency_ms[ok]))
-
     def log_event(self, text: str, level: str, tick: int, sim_time: float, wall_time: float | None) -> None:
         """A text log line at ``tick``."""
         set_time(self.rec, tick, sim_time, wall_time)

@@ -30,8 +30,8 @@ import pytest
 from numpy.typing import NDArray
 
 from formation.model import compile_model
+from formation.plugins import load_spec
 from formation.reference import Trajectory, simulate
-from formation.spec import load_spec
 from recording.viewer import stop as stop_process
 from tests.conftest import spec_dict
 from tests.tomlwriter import dumps

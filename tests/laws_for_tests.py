@@ -41,7 +41,7 @@ class ReversedSum(Displacement):
         acc = [z[last][a] - want[last][a] for a in dims]
         for s in range(last - 1, -1, -1):
             acc = [acc[a] + (z[s][a] - want[s][a]) for a in dims]
-        k = float(self.values["shape_gain"])
+        k = self.shape_gain
         return [k * x for x in acc], exchange
 
 
@@ -62,7 +62,7 @@ class LeakyPadding(Displacement):
         acc = err[..., 0, :]
         for s in range(1, err.shape[-2]):
             acc = acc + err[..., s, :]
-        u: FloatArray = float(self.values["shape_gain"]) * acc
+        u: FloatArray = self.shape_gain * acc
         return u, exchange
 
     def agent(self, tables: AgentTables, z: Vectors, exchange: Exchange,
@@ -72,7 +72,7 @@ class LeakyPadding(Displacement):
         acc = [z[0][a] - want[0][a] + 0.25 for a in dims]
         for s in range(1, len(z)):
             acc = [acc[a] + (z[s][a] - want[s][a] + 0.25) for a in dims]
-        k = float(self.values["shape_gain"])
+        k = self.shape_gain
         return [k * x for x in acc], exchange
 
 
@@ -84,7 +84,7 @@ class GlobalState(Displacement):
 
     def __init__(self, *args: object, **kwargs: object) -> None:
         super().__init__(*args, **kwargs)  # type: ignore[arg-type]
-        self.values["shape_gain"] = float(self.values["shape_gain"]) * (1.0 + 1e-9 * next(_instances))
+        self.values["shape_gain"] = self.shape_gain * (1.0 + 1e-9 * next(_instances))
 
 
 class NumpyScalars(Displacement):

@@ -18,7 +18,7 @@ import pytest
 
 from formation.metrics import distance_errors
 from formation.model import compile_model
-from formation.spec import load_spec
+from formation.plugins import load_spec
 from tests.distributed_support import (
     PORT_RANGE,
     alive,

@@ -20,14 +20,15 @@ import pytest
 import formation
 from formation.analysis import analyse
 from formation.metrics import distance_errors
+from formation.plugins import load_spec, robot_of, with_dynamics
 from formation.robots.double_integrator import continuous_rate, sampled_mode
-from formation.spec import DelaySpec, FormationSpec, load_spec
+from formation.spec import DelaySpec, FormationSpec
 from formation.stability import decay_rate, model_loop, spectral_radius
 from tests.conftest import SPECS
 
 
 def under(base: str, model: str, **values: Any) -> FormationSpec:
-    return load_spec(SPECS / f"{base}.toml").with_dynamics(model, **values)
+    return with_dynamics(load_spec(SPECS / f"{base}.toml"), model, **values)
 
 
 @pytest.mark.parametrize(("base", "model"), [
@@ -56,7 +57,7 @@ def test_every_model_reaches_the_single_integrators_target_at_the_predicted_rate
     if model == "unicycle":  # the projected points are single integrators to first order
         assert checked.rates.discrete == single.rates.discrete
     else:
-        k = spec.robot.values["tracking_gain"]
+        k = robot_of(spec).values["tracking_gain"]
         assert checked.rates.continuous == pytest.approx(min(continuous_rate(float(x), float(k)) for x in lam),
                                                          rel=1e-12)
         assert checked.rates.continuous != pytest.approx(single.rates.continuous, rel=1e-3)
@@ -79,7 +80,7 @@ def test_the_sampled_rate_per_mode_equals_the_delayed_loops_companion(gain: floa
     spec = under("rectangle_2d", "double-integrator", tracking_gain=gain)
     a = analyse(spec)
     loop = model_loop(a.model, a.target)
-    rho = spectral_radius(loop, spec.run.dt, 0, spec.robot.sampled_plant(spec.run.dt))
+    rho = spectral_radius(loop, spec.run.dt, 0, robot_of(spec).sampled_plant(spec.run.dt))
     assert a.rates.discrete == pytest.approx(decay_rate(rho, spec.run.dt), rel=1e-9)
 
 
@@ -121,7 +122,7 @@ def test_a_delay_of_one_tick_destabilises_the_double_integrator_at_k_v_10_as_its
         spec = under("rectangle_2d", "double-integrator", tracking_gain=gain).with_overrides(delay=DelaySpec(delay))
         a = analyse(spec)
         loop = model_loop(a.model, a.target)
-        rho = spectral_radius(loop, spec.run.dt, delay, spec.robot.sampled_plant(spec.run.dt))
+        rho = spectral_radius(loop, spec.run.dt, delay, robot_of(spec).sampled_plant(spec.run.dt))
         assert (rho < 1.0) is stable, (gain, delay, rho)
         result = formation.simulate(spec, analysis=a, stride=100)
         errors = [float(np.max(np.abs(distance_errors(a.model, p)))) for p in result.trajectory.p]
@@ -143,7 +144,7 @@ def test_the_unicycles_centres_settle_behind_the_reported_points_and_its_limits_
     traj = formation.simulate(spec, analysis=a).trajectory
     assert traj.s is not None
     theta = traj.s[..., 0]
-    centres = spec.robot.body_points(traj.p, traj.s)
+    centres = robot_of(spec).body_points(traj.p, traj.s)
     dt = spec.run.dt
     assert np.max(np.abs(np.diff(theta, axis=0))) <= dt * omega_max * (1 + 1e-12)
     assert np.max(np.linalg.norm(np.diff(centres, axis=0), axis=2)) <= dt * v_max * (1 + 1e-12)

@@ -25,7 +25,7 @@ import numpy as np
 import pytest
 
 from formation.analysis import analyse
-from formation.spec import load_spec
+from formation.plugins import load_spec
 from tests.distributed_support import (
     formation,
     kill_quietly,

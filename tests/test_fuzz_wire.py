@@ -30,8 +30,8 @@ import numpy as np
 import pytest
 
 from formation.model import compile_model
+from formation.plugins import load_spec
 from formation.reference import simulate
-from formation.spec import load_spec
 from tests import wire_support as wire
 from tests.distributed_support import (
     formation,

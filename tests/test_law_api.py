@@ -13,6 +13,7 @@ import pytest
 
 import formation
 from formation.errors import SpecError
+from formation.plugins import with_law
 from tests.conftest import ROOT, SPECS, spec_dict
 from tests.tomlwriter import dumps
 from transport.processes import free_port
@@ -24,8 +25,8 @@ def test_import_formation_stays_cheap_and_agents_of_the_paper_load_no_scipy() ->
     code = ("import sys, formation\n"
             "assert 'numpy' not in sys.modules, 'import formation imports numpy'\n"
             "from formation.model import compile_model\n"
-            "from formation.spec import load_spec\n"
-            "from agents.controller import LocalController\n"
+            "from formation.plugins import load_spec\n"
+            "from protocol.controller import LocalController\n"
             "m = compile_model(load_spec(sys.argv[1]))\n"
             "LocalController.for_agent(m.neighbourhood(3))\n"
             "print(sorted(k for k in sys.modules if k.split('.')[0] == 'scipy')[:3])\n")
@@ -48,7 +49,7 @@ def test_simulate_a_spec_file_or_a_spec(tmp_path: Path) -> None:
     with pytest.raises(SpecError, match=r"bad.toml: edges: the graph is not rigid"):
         formation.simulate(bad)
     with pytest.raises(SpecError, match=r"control.law: unknown law 'nope'"):
-        spec.with_law("nope")
+        with_law(spec, "nope")
 
 
 def readme_example() -> str:

@@ -17,10 +17,10 @@ import numpy as np
 import pytest
 
 from formation.errors import SpecError
-from formation.law import LAWS, Law, register_law
+from formation.law import LAWS, Law
 from formation.model import compile_model
+from formation.plugins import compass_of, law_of, load_spec, parse_spec, register_law
 from formation.registry import Registry
-from formation.spec import load_spec, parse_spec
 from tests.conftest import SPECS, spec_dict
 from tests.laws_for_tests import HalfDisplacement
 
@@ -44,8 +44,8 @@ def error_of(doc: dict[str, Any]) -> str:
 def test_the_default_law_is_the_paper_and_its_numbers_are_unchanged() -> None:
     spec = load_spec(SPECS / "rectangle_2d.toml")
     assert spec.control.law == "sun2017"
-    assert type(spec.law).__name__ == "Sun2017"
-    assert spec.law.values == {"shape_gain": 1.0, "orientation_gain": 1.0}
+    assert type(law_of(spec)).__name__ == "Sun2017"
+    assert law_of(spec).values == {"shape_gain": 1.0, "orientation_gain": 1.0}
     explicit = parse_spec(with_control("rectangle_2d", law="sun2017", shape_gain=1.0, orientation_gain=1.0))
     assert explicit.control == spec.control
 
@@ -86,7 +86,7 @@ def test_compass_follows_the_law_frames_and_assumption_1() -> None:
     assert text == ("agents[2].frame_deg: agent 3 must be aligned with the world frame (law 'displacement' needs a "
                     "compass on every agent), got 30.0; set allow_misaligned = true to study compass errors")
     doc["agents"][2]["allow_misaligned"] = True
-    assert parse_spec(doc).compass_agent_ids == frozenset({1, 2, 3, 4})
+    assert compass_of(parse_spec(doc)) == frozenset({1, 2, 3, 4})
     # frame defaults: random for agents without a compass, aligned for those with one
     paper = compile_model(load_spec(SPECS / "rectangle_2d.toml"))
     displacement = compile_model(parse_spec(with_control("rectangle_2d", law="displacement")))
@@ -102,8 +102,8 @@ def test_a_law_in_a_file_is_taken_relative_to_the_spec(tmp_path: Path, write_spe
     doc = with_control("rectangle_2d", law="laws/mine.py:Mine", shape_gain=2.0)
     spec = load_spec(write_spec(doc, "spec"))
     assert spec.control.law == f"{tmp_path / 'laws' / 'mine.py'}:Mine"  # canonical: absolute
-    assert spec.law.values == {"shape_gain": 2.0}
-    assert type(spec.law).__mro__[1] is HalfDisplacement
+    assert law_of(spec).values == {"shape_gain": 2.0}
+    assert type(law_of(spec)).__mro__[1] is HalfDisplacement
     # a file that does not import is one line with where it broke
     (tmp_path / "laws" / "broken.py").write_text("x = 1\ny = 1 / 0\n")
     with pytest.raises(SpecError) as info:
@@ -115,10 +115,10 @@ def test_a_law_in_a_file_is_taken_relative_to_the_spec(tmp_path: Path, write_spe
 
 def test_dotted_paths_and_registered_laws(tmp_path: Path) -> None:
     spec = parse_spec(with_control("rectangle_2d", law="tests.laws_for_tests:HalfDisplacement"))
-    assert isinstance(spec.law, HalfDisplacement)
+    assert isinstance(law_of(spec), HalfDisplacement)
     register_law("half-displacement-test", HalfDisplacement, override=True)
     assert "half-displacement-test" in LAWS.ids()
-    assert isinstance(parse_spec(with_control("rectangle_2d", law="half-displacement-test")).law, HalfDisplacement)
+    assert isinstance(law_of(parse_spec(with_control("rectangle_2d", law="half-displacement-test"))), HalfDisplacement)
     with pytest.raises(ValueError, match="already registered"):
         register_law("half-displacement-test", HalfDisplacement)
     with pytest.raises(ValueError, match="plain name"):

@@ -13,19 +13,20 @@ from typing import Any
 import numpy as np
 import pytest
 
-from agents.controller import LocalController
 from formation.analysis import analyse
 from formation.frames import rotation_2d
 from formation.kinematics import integrate
 from formation.laws.bearing import scaled_target, unit_rows
 from formation.metrics import measured_rate, target_errors
 from formation.model import FormationModel
+from formation.plugins import law_of, parse_spec
 from formation.reference import simulate
 from formation.rigidity import edge_vectors
 from formation.sensing import Sensor, SensorStreams
-from formation.spec import FormationSpec, parse_spec
+from formation.spec import FormationSpec
 from formation.stability import world_field
 from formation.theory import graph_laplacian
+from protocol.controller import LocalController
 from tests.conftest import spec_dict
 from tests.test_theory import numeric_jacobian
 
@@ -131,7 +132,7 @@ def test_bearing_linearisation_matches_finite_differences(base: str) -> None:
     a = analyse(spec)
     p = scaled_target(a.target, a.model.positions0)
     J = fd_jacobian(a.model, p)
-    lin = spec.law.linearisation(a.model, a.target)
+    lin = law_of(spec).linearisation(a.model, a.target)
     assert lin is not None
     assert np.allclose(J, -lin.F, atol=1e-7)
     # the trivial motions: d translations and the scaling about the centroid
@@ -191,7 +192,7 @@ def test_orientation_alignment_linearisation_blocks() -> None:
     a = analyse(parse_spec(doc))
     L = graph_laplacian(a.model.edges, a.model.n)
     assert np.allclose(fd_jacobian(a.model, a.target), -0.8 * np.kron(L, np.eye(2)), atol=1e-7)
-    lin = a.model.spec.law.linearisation(a.model, a.target)
+    lin = law_of(a.model.spec).linearisation(a.model, a.target)
     assert lin is not None
     assert np.allclose(lin.F[:8, :8], 0.8 * np.kron(L, np.eye(2)))
     assert np.allclose(lin.F[8:, 8:], 1.7 * L[2:, 2:])  # anchors 1, 2 removed

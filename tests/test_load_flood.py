@@ -31,7 +31,7 @@ import numpy as np
 import pytest
 
 from formation.analysis import analyse
-from formation.spec import load_spec
+from formation.plugins import load_spec
 from tests.distributed_support import formation, new_run_id, stop, summary, wait_checkpoint
 from tests.flood_support import Flood, FloodReport
 from tests.tomlwriter import dumps

@@ -14,8 +14,9 @@ import numpy as np
 import pytest
 
 from formation.model import FormationModel, compile_model
+from formation.plugins import load_spec
 from formation.reference import simulate
-from formation.spec import DelaySpec, LossSpec, RunSpec, load_spec
+from formation.spec import DelaySpec, LossSpec, RunSpec
 from protocol import codec
 from protocol.agent import (
     COORDINATOR_GRACE_S,

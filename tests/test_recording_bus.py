@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 
 from formation.analysis import analyse
-from formation.spec import load_spec
+from formation.plugins import load_spec
 from protocol.codec import Event, FlushRequest
 from protocol.telemetry import TelemetryBuffer, WorldBuffer, decode_telemetry, decode_world
 from recording.commands import RECORDER_NICE

@@ -16,9 +16,10 @@ from formation.analysis import analyse
 from formation.frames import STREAM_LOSS, STREAM_NOISE, agent_rng, rotation_2d
 from formation.metrics import target_errors
 from formation.model import compile_model
+from formation.plugins import load_spec, parse_spec
 from formation.reference import simulate
 from formation.sensing import SensorStreams
-from formation.spec import FormationSpec, load_spec, parse_spec
+from formation.spec import FormationSpec
 from tests.conftest import SPECS, spec_dict
 
 RECT = SPECS / "rectangle_2d.toml"

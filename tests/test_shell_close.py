@@ -18,7 +18,7 @@ from agents.process import AgentConfig, AgentProcess
 from coordinator.world import CoordinatorConfig, CoordinatorProcess
 from formation.analysis import analyse
 from formation.errors import RunError
-from formation.spec import load_spec
+from formation.plugins import load_spec
 from protocol.coordinator import ControlOut, EventOut, TruthOut, WorldOut
 from tests import wire_support as wire
 from tests.distributed_support import new_run_id, router

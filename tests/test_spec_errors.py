@@ -12,7 +12,8 @@ from typing import Any
 import pytest
 
 from formation.errors import SpecError
-from formation.spec import MAX_AGENTS, load_spec
+from formation.plugins import load_spec
+from formation.spec import MAX_AGENTS
 from tests.conftest import ROOT, spec_dict
 
 Doc = dict[str, Any]

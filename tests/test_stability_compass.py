@@ -13,8 +13,9 @@ from formation.analysis import analyse
 from formation.frames import rotation_2d, rotation_rpy
 from formation.metrics import distance_errors, orientation_errors_deg
 from formation.model import compile_model
+from formation.plugins import load_spec
 from formation.reference import simulate
-from formation.spec import DelaySpec, load_spec
+from formation.spec import DelaySpec
 from formation.stability import linear_misalignment, misaligned_equilibrium, model_loop
 
 SPECS = Path(__file__).resolve().parent.parent / "specs"

@@ -16,9 +16,10 @@ from formation.control import control_command
 from formation.kinematics import local_to_world
 from formation.metrics import measured_rate, target_errors
 from formation.model import compile_model
+from formation.plugins import load_spec
 from formation.reference import simulate
 from formation.sensing import measure as sense
-from formation.spec import ControlSpec, DelaySpec, FormationSpec, load_spec
+from formation.spec import ControlSpec, DelaySpec, FormationSpec
 from formation.stability import (
     companion,
     critical_delay,

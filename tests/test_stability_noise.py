@@ -13,8 +13,9 @@ from experiments.blas import single_threaded_blas
 from formation.analysis import analyse
 from formation.metrics import distance_errors
 from formation.model import compile_model
+from formation.plugins import load_spec
 from formation.reference import simulate
-from formation.spec import DelaySpec, FormationSpec, NoiseSpec, load_spec
+from formation.spec import DelaySpec, FormationSpec, NoiseSpec
 from formation.stability import model_loop, noise_gain
 
 RECTANGLE = Path(__file__).resolve().parent.parent / "specs" / "rectangle_2d.toml"

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import pytest
 
+from formation.plugins import robot_of
 from tests.conftest import SPECS
 from tests.test_sweep_laws import rows, sweep
 
@@ -73,12 +74,12 @@ def test_a_points_model_reaches_the_runs_spec_and_its_toml() -> None:
 
     from experiments.grid import NO_PATTERN, Point, apply_point
     from experiments.spec_toml import dump_spec
-    from formation.spec import load_spec, parse_spec
+    from formation.plugins import load_spec, parse_spec, with_dynamics
 
-    spec = load_spec(SPECS / "rectangle_2d.toml").with_dynamics("unicycle", projection_distance=0.4,
+    spec = with_dynamics(load_spec(SPECS / "rectangle_2d.toml"), "unicycle", projection_distance=0.4,
                                                                  max_turn_rate=3.0)
     spec = replace(spec, agents=tuple(replace(a, heading_deg=10.0 * a.id) if a.id > 2 else a for a in spec.agents))
-    assert spec.robot.values["max_forward_speed"] == math.inf
+    assert robot_of(spec).values["max_forward_speed"] == math.inf
     back = parse_spec(tomllib.loads(dump_spec(spec)))
     assert replace(back, source=None) == replace(spec, source=None)
     point = Point(0.0, 0, 0.0, 0.0, NO_PATTERN, 1.0, 0.01, "sun2017", "double-integrator")

@@ -13,6 +13,7 @@ import pytest
 from formation.analysis import analyse
 from formation.control import control_command
 from formation.model import FormationModel, compile_model
+from formation.plugins import load_spec, parse_spec
 from formation.rigidity import (
     edge_vectors,
     infinitesimal_rank,
@@ -22,7 +23,6 @@ from formation.rigidity import (
     rigidity_matrix,
     trivial_motions,
 )
-from formation.spec import load_spec, parse_spec
 from formation.theory import compact_vector_field, linearisation, paper_linearisation, rates
 from tests.conftest import SPECS, spec_dict
 

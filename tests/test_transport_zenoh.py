@@ -8,7 +8,6 @@ import signal
 import subprocess
 import sys
 import textwrap
-import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -19,7 +18,6 @@ from tests.distributed_support import PORT_RANGE, formation, new_run_id, router,
 from transport.liveliness import watch_tokens
 from transport.processes import free_port
 from transport.session import client_options, open_session
-from transport.wakeup import Waker
 
 HOLDER = textwrap.dedent("""
     import sys, time
@@ -66,24 +64,6 @@ def test_liveliness_notices_a_killed_or_frozen_process(signum: int, within_s: fl
     events = [(k == key, alive, round(at - sent, 3)) for k, alive, at in seen]
     assert all(same_key for same_key, _, _ in events), events
     assert events[-1][2] < within_s, events
-
-
-def test_waker_heartbeat_and_wake_end_a_blocked_recv() -> None:
-    import zenoh
-
-    with router() as endpoint, open_session(client_options([endpoint], None)) as s:
-        sub = s.declare_subscriber("formation/waker-test/**", zenoh.handlers.FifoChannel(16))
-        events: queue.SimpleQueue[tuple[object, ...]] = queue.SimpleQueue()
-        waker = Waker(s, "formation/waker-test/_wake", events, period_s=0.1).start(handle_signals=False)
-        try:
-            t0 = time.monotonic()
-            sample = sub.recv()  # nothing else publishes here: only the heartbeat can end this
-            assert str(sample.key_expr) == "formation/waker-test/_wake"
-            assert time.monotonic() - t0 < 1.0
-            threading.Timer(0.05, waker.wake).start()
-            assert str(sub.recv().key_expr) == "formation/waker-test/_wake"
-        finally:
-            waker.close()
 
 
 def test_router_runs_until_sigterm_and_exits_0() -> None:

@@ -71,10 +71,6 @@ class KeySpace:
         that answers recovery queries from its history."""
         return f"{self.prefix}/agent/{agent_id}/position"
 
-    @property
-    def all_truths(self) -> str:
-        return f"{self.prefix}/truth/*"
-
     def telemetry(self, agent_id: int) -> str:
         """Where an agent puts its batched own-frame view (for the recorder)."""
         return f"{self.prefix}/agent/{agent_id}/telemetry"
@@ -141,11 +137,6 @@ class KeySpace:
         if not (key.startswith(head) and key.endswith(tail)):
             return None
         return _positive_int(key[len(head): len(key) - len(tail)])
-
-    def truth_of(self, key: str) -> int | None:
-        """The agent id of a truth key ``<prefix>/truth/<i>``, else ``None``."""
-        head = f"{self.prefix}/truth/"
-        return _positive_int(key[len(head):]) if key.startswith(head) else None
 
     def alive_agent_of(self, key: str) -> int | None:
         """The agent id of a liveliness key ``<prefix>/alive/agent/<i>``, else ``None``."""

@@ -53,12 +53,3 @@ def router_reachable(session: zenoh.Session) -> bool:
         return bool(session.info.routers_zid())
     except RuntimeError:  # "Already mutably borrowed": the session is being closed by another thread
         return False
-
-
-def alive_tokens(session: zenoh.Session, key_expr: str, timeout_s: float = 1.0) -> set[str]:
-    """The keys of the tokens matching ``key_expr`` that are alive now (a liveliness query)."""
-    keys: set[str] = set()
-    for reply in session.liveliness().get(key_expr, timeout=timeout_s):
-        if reply.ok is not None:
-            keys.add(str(reply.ok.key_expr))
-    return keys

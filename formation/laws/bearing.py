@@ -33,7 +33,7 @@ from formation.laws.displacement import desired_vectors
 from formation.registry import Parameter
 
 if TYPE_CHECKING:
-    from formation.model import FormationModel
+    from formation.layout import Layout
 
 
 def unit_rows(v: FloatArray) -> FloatArray:
@@ -80,7 +80,7 @@ class Bearing(Law):
     compass: ClassVar[Compass] = "every-agent"
     needs_target: ClassVar[bool] = True
 
-    def tables(self, model: FormationModel, target: FloatArray | None) -> Tables:
+    def tables(self, model: Layout, target: FloatArray | None) -> Tables:
         assert target is not None
         return Tables({"bearing": unit_rows(desired_vectors(model, target))}, {})
 
@@ -101,7 +101,7 @@ class Bearing(Law):
         acc = term[..., 0, :]
         for s in range(1, term.shape[-2]):
             acc = acc + term[..., s, :]
-        u: FloatArray = float(self.values["shape_gain"]) * acc
+        u: FloatArray = self.shape_gain * acc
         return u, exchange
 
     def agent(self, tables: AgentTables, z: Vectors, exchange: Exchange,
@@ -123,9 +123,9 @@ class Bearing(Law):
             else:
                 term = [0.0 for _ in dims]
             acc = term if s == 0 else [acc[a] + term[a] for a in dims]
-        k = float(self.values["shape_gain"])
+        k = self.shape_gain
         return [k * x for x in acc], exchange
 
-    def linearisation(self, model: FormationModel, target: FloatArray) -> Linearisation:
-        F = float(self.values["shape_gain"]) * bearing_laplacian(scaled_target(target, model.positions0), model.edges)
+    def linearisation(self, model: Layout, target: FloatArray) -> Linearisation:
+        F = self.shape_gain * bearing_laplacian(scaled_target(target, model.positions0), model.edges)
         return Linearisation(F, model.d + 1, "k (H x I)^T diag(P(g*_k)/|e_k|) (H x I) at the initial scale")

@@ -31,10 +31,10 @@ from formation.law import (
 from formation.registry import Parameter
 
 if TYPE_CHECKING:
-    from formation.model import FormationModel
+    from formation.layout import Layout
 
 
-def desired_vectors(model: FormationModel, target: FloatArray) -> FloatArray:
+def desired_vectors(model: Layout, target: FloatArray) -> FloatArray:
     """``p*_j - p*_i`` (n, K, d) for every real slot of ``model``, zero in padded slots."""
     rel = target[model.slot_index] - target[:, None, :]
     out: FloatArray = np.where(model.slot_valid[..., None], rel, 0.0)
@@ -52,7 +52,7 @@ class Displacement(Law):
     compass: ClassVar[Compass] = "every-agent"
     needs_target: ClassVar[bool] = True
 
-    def tables(self, model: FormationModel, target: FloatArray | None) -> Tables:
+    def tables(self, model: Layout, target: FloatArray | None) -> Tables:
         assert target is not None
         return Tables({"desired": desired_vectors(model, target)}, {})
 
@@ -62,7 +62,7 @@ class Displacement(Law):
         acc = err[..., 0, :]
         for s in range(1, err.shape[-2]):
             acc = acc + err[..., s, :]
-        u: FloatArray = float(self.values["shape_gain"]) * acc
+        u: FloatArray = self.shape_gain * acc
         return u, exchange
 
     def agent(self, tables: AgentTables, z: Vectors, exchange: Exchange,
@@ -72,12 +72,12 @@ class Displacement(Law):
         acc = [z[0][a] - want[0][a] for a in dims]
         for s in range(1, len(z)):
             acc = [acc[a] + (z[s][a] - want[s][a]) for a in dims]
-        k = float(self.values["shape_gain"])
+        k = self.shape_gain
         return [k * x for x in acc], exchange
 
-    def linearisation(self, model: FormationModel, target: FloatArray) -> Linearisation:
+    def linearisation(self, model: Layout, target: FloatArray) -> Linearisation:
         from formation.theory import graph_laplacian
 
         L = graph_laplacian(model.edges, model.n)
-        F = np.asarray(float(self.values["shape_gain"]) * np.kron(L, np.eye(model.d)), dtype=np.float64)
+        F = np.asarray(self.shape_gain * np.kron(L, np.eye(model.d)), dtype=np.float64)
         return Linearisation(F, model.d, "k (L x I), L the graph Laplacian")

@@ -57,10 +57,10 @@ from formation.laws.displacement import desired_vectors
 from formation.registry import Parameter
 
 if TYPE_CHECKING:
-    from formation.model import FormationModel
+    from formation.layout import Layout
 
 
-def back_slots(model: FormationModel) -> IntArray:
+def back_slots(model: Layout) -> IntArray:
     """For each slot ``s`` of agent ``i`` (neighbour ``j``): the slot of ``i`` among ``j``'s (n, K)."""
     idx, valid = model.slot_index, model.slot_valid
     out = np.zeros(idx.shape, dtype=np.int64)
@@ -88,10 +88,10 @@ class OrientationAlignment(Law):
     def exchange_length(self, degree: int, dimension: int) -> int:
         return 2 + 2 * degree
 
-    def tables(self, model: FormationModel, target: FloatArray | None) -> Tables:
+    def tables(self, model: Layout, target: FloatArray | None) -> Tables:
         assert target is not None
         anchors = np.array([int(i) in model.spec.orientation_agent_ids for i in model.ids], dtype=bool)
-        step = np.full(model.n, model.spec.run.dt * float(self.values["orientation_gain"]))
+        step = np.full(model.n, model.spec.run.dt * self.orientation_gain)
         return Tables({"desired": desired_vectors(model, target), "back": back_slots(model)},
                       {"anchor": anchors, "step": step})
 
@@ -138,7 +138,7 @@ class OrientationAlignment(Law):
         ux, uy = ex[:, 0], ey[:, 0]
         for s in range(1, K):
             ux, uy = ux + ex[:, s], uy + ey[:, s]
-        k = float(self.values["shape_gain"])
+        k = self.shape_gain
         u: FloatArray = np.stack([k * ux, k * uy], axis=-1)
         nxt = np.zeros_like(exchange)
         nxt[:, 0], nxt[:, 1] = nr, ni
@@ -178,10 +178,10 @@ class OrientationAlignment(Law):
             ex = zx - (c * want[s][0] + s_ * want[s][1])
             ey = zy - (c * want[s][1] - s_ * want[s][0])
             ux, uy = (ex, ey) if s == 0 else (ux + ex, uy + ey)
-        k = float(self.values["shape_gain"])
+        k = self.shape_gain
         return [k * ux, k * uy], (nr, ni, *bearings)
 
-    def linearisation(self, model: FormationModel, target: FloatArray) -> Linearisation:
+    def linearisation(self, model: Layout, target: FloatArray) -> Linearisation:
         from scipy.linalg import block_diag
 
         from formation.theory import graph_laplacian
@@ -190,7 +190,7 @@ class OrientationAlignment(Law):
         anchors = [r for r, i in enumerate(model.ids) if int(i) in model.spec.orientation_agent_ids]
         free = [r for r in range(model.n) if r not in anchors]
         L_theta = L[np.ix_(free, free)] if anchors else L
-        ks, ko = float(self.values["shape_gain"]), float(self.values["orientation_gain"])
+        ks, ko = self.shape_gain, self.orientation_gain
         F = block_diag(ks * np.kron(L, np.eye(2)), ko * L_theta)
         formula = "k_s (L x I) (positions) and k_o L_theta (estimates" + (", anchors removed)" if anchors else ")")
         return Linearisation(np.asarray(F, dtype=np.float64), 2 + (0 if anchors else 1), formula)

@@ -17,7 +17,7 @@ from formation.law import AgentTables, BoolArray, Compass, Exchange, FloatArray,
 from formation.registry import Parameter
 
 if TYPE_CHECKING:
-    from formation.model import FormationModel
+    from formation.layout import Layout
 
 
 class Sun2017(Law):
@@ -32,7 +32,7 @@ class Sun2017(Law):
     compass: ClassVar[Compass] = "orientation-agents"
     frame_invariant: ClassVar[bool] = True
 
-    def tables(self, model: FormationModel, target: FloatArray | None) -> Tables:
+    def tables(self, model: Layout, target: FloatArray | None) -> Tables:
         return Tables({"distance_sq": model.slot_distance_sq, "desired": model.slot_desired,
                        "oriented": model.slot_oriented}, {})
 
@@ -40,13 +40,13 @@ class Sun2017(Law):
               neighbour_exchange: FloatArray) -> tuple[FloatArray, FloatArray]:
         s = tables.slots
         u = control_command(z, s["distance_sq"], s["desired"], s["oriented"],
-                            float(self.values["shape_gain"]), float(self.values["orientation_gain"]))
+                            self.shape_gain, self.orientation_gain)
         return u, exchange
 
     @cached_property
     def gains(self) -> tuple[float, float]:
         """``(k_s, k_o)`` as floats."""
-        return float(self.values["shape_gain"]), float(self.values["orientation_gain"])
+        return self.shape_gain, self.orientation_gain
 
     def agent(self, tables: AgentTables, z: Vectors, exchange: Exchange,
               neighbour_exchange: Sequence[Exchange]) -> tuple[list[float], Exchange]:
@@ -54,11 +54,10 @@ class Sun2017(Law):
         ks, ko = self.gains
         return command_of_one(z, s["distance_sq"], s["desired"], s["oriented"], ks, ko), exchange
 
-    def linearisation(self, model: FormationModel, target: FloatArray) -> Linearisation:
-        from formation.analysis import PAPER_RATE_MAX_DOF
-        from formation.theory import expected_null_dimension, linearisation, paper_linearisation
+    def linearisation(self, model: Layout, target: FloatArray) -> Linearisation:
+        from formation.theory import PAPER_RATE_MAX_DOF, expected_null_dimension, linearisation, paper_linearisation
 
-        ks, ko = float(self.values["shape_gain"]), float(self.values["orientation_gain"])
+        ks, ko = self.shape_gain, self.orientation_gain
         F = linearisation(target, model.edges, model.orient_edges, ks, ko)
         oriented = bool(model.orient_edges.shape[0])
         paper = (paper_linearisation(target, model.edges, model.orient_edges, ks, ko)

@@ -23,7 +23,6 @@ from collections.abc import Sequence
 
 from formation.law import AgentLaw, Exchange
 from formation.model import Neighbourhood
-from formation.spec import ControlSpec
 
 
 class LocalController:
@@ -44,9 +43,8 @@ class LocalController:
         self._step, self._tables = law.law.agent, law.tables  # (AgentLaw.step, one call less per tick)
 
     @classmethod
-    def for_agent(cls, neighbourhood: Neighbourhood, control: ControlSpec | None = None) -> LocalController:
-        """The controller of the agent described by ``neighbourhood`` (its local constraint data and
-        law). ``control`` is not needed (the law comes with the neighbourhood) and is ignored."""
+    def for_agent(cls, neighbourhood: Neighbourhood) -> LocalController:
+        """The controller of the agent described by ``neighbourhood`` (its local constraint data and law)."""
         return cls(neighbourhood.law)
 
     def command(self, z: Sequence[Sequence[float]],
