@@ -6,9 +6,17 @@ import os
 import socket
 from collections.abc import Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, cast
 
 from formation.metrics import summarise
+from formation.summary import (
+    AgentTiming,
+    DistributedSummary,
+    Percentiles,
+    RealtimeSummary,
+    RealtimeTables,
+    RecordingTable,
+)
 from protocol.codec import Report
 from protocol.samples import Samples, quantiles
 
@@ -17,7 +25,7 @@ if TYPE_CHECKING:
     from protocol.coordinator import CoordinatorCore
 
 
-def percentiles(*series: Samples, also: Sequence[float] = ()) -> dict[str, float | int | None]:
+def percentiles(*series: Samples, also: Sequence[float] = ()) -> Percentiles:
     """``{"median", "p99", "max", "count"}`` of the values of ``series`` pooled (None entries when
     there are none), same unit, and a ``"p<q>"`` entry for each percentile ``q`` in ``also``:
     ``count`` and ``max`` over every value given, the percentiles over the kept ones
@@ -31,7 +39,7 @@ def percentiles(*series: Samples, also: Sequence[float] = ()) -> dict[str, float
     else:
         table = {"median": found[0], "p99": found[1], "max": max(s.peak for s in series), "count": count}
         table.update((f"p{q:g}", x) for q, x in zip(also, found[2:], strict=True))
-    return table
+    return cast(Percentiles, table)  # (the p<q> keys are computed; formation.summary.check validates them)
 
 
 def agent_key(agent_id: int) -> str:
@@ -54,7 +62,7 @@ def _fraction(part: int, whole: int) -> float | None:
 
 def realtime_tables(ids: Sequence[int], reports: dict[int, Report], command_latency_ms: Samples,
                     coordinator_jitter_ms: Samples, stale_commands: dict[int, int],
-                    integrated: dict[int, int]) -> dict[str, Any]:
+                    integrated: dict[int, int]) -> RealtimeTables:
     """Real-time statistics: message latency, loop jitter, reading ages, stale and lost per agent.
 
     ``latency_ms`` pools the one-way latencies of every truth message (coordinator -> agent, as
@@ -67,7 +75,7 @@ def realtime_tables(ids: Sequence[int], reports: dict[int, Report], command_late
     """
     truth_all: list[Samples] = []
     ages_all: list[Samples] = []
-    agents: dict[str, Any] = {}
+    agents: dict[str, AgentTiming | None] = {}
     stale_total = ticks_total = lost_total = readings_total = 0
     for i in ids:
         r = reports.get(i)
@@ -111,7 +119,7 @@ def realtime_tables(ids: Sequence[int], reports: dict[int, Report], command_late
     }
 
 
-def recording_table(core: CoordinatorCore) -> dict[str, Any]:
+def recording_table(core: CoordinatorCore) -> RecordingTable:
     """What became of the run's recording: sent by the agents and the coordinator, and recorded.
 
     ``status``: ``"none"`` (no recorder), ``"complete"``, ``"incomplete"`` (batches were sent
@@ -120,7 +128,7 @@ def recording_table(core: CoordinatorCore) -> dict[str, Any]:
     """
     sent = {str(i): (r.stats.get("telemetry_batches") if (r := core.reports.get(i)) else None) for i in core.ids}
     rec = core.recorded
-    table: dict[str, Any] = {"status": core.recording_status, "world_batches_sent": core.world.batches,
+    table: RecordingTable = {"status": core.recording_status, "world_batches_sent": core.world.batches,
                              "telemetry_batches_sent": sent}
     if rec is not None:
         table.update({"path": rec.path, "world_batches_recorded": rec.world_batches,
@@ -130,7 +138,7 @@ def recording_table(core: CoordinatorCore) -> dict[str, Any]:
 
 
 def run_summary(core: CoordinatorCore, analysis: Analysis, run_id: str, wall: float,
-                profile: dict[str, float], cpu_steal: float | None = None) -> dict[str, Any]:
+                profile: dict[str, float], cpu_steal: float | None = None) -> DistributedSummary | RealtimeSummary:
     """``summary.json`` of a distributed run from the coordinator's state at the end.
 
     ``wall`` is the wall time of the tick loop (s); ``profile`` the coordinator's own timing
@@ -139,7 +147,7 @@ def run_summary(core: CoordinatorCore, analysis: Analysis, run_id: str, wall: fl
     """
     a = analysis
     stop = core.stop
-    summary = summarise(
+    base = summarise(
         core.model, a.target, *core.trajectory.arrays(), backend="zenoh",
         predicted_rate=a.rates.continuous, predicted_rate_discrete=a.rates.discrete, reflected=a.reflected,
         wall_time_s=wall, ticks=core.k,
@@ -150,32 +158,33 @@ def run_summary(core: CoordinatorCore, analysis: Analysis, run_id: str, wall: fl
         return {str(i): (value(reports[i]) if i in reports else None) for i in ids}
 
     spec_source = core.spec.source
-    summary.update({
-        "spec_path": str(Path(spec_source).resolve()) if spec_source else None,
-        "mode": core.mode,
-        "run_id": run_id,
-        "completed": core.completed,
-        "status": "completed" if stop is None else stop.status,
-        "error": None if stop is None else stop.message,
-        "on_agent_loss": core.spec.run.on_agent_loss,
-        "lost_agents": {str(i): k for i, k in sorted(core.lost_at.items())},
-        "lost_readings": per_agent(lambda r: r.lost_readings),
-        "rejected_messages": {"coordinator": c.rejected,
-                              **{agent_key(i): (reports[i].rejected if i in reports else None) for i in ids}},
-        "processes": process_table(ids, reports, {"pid": os.getpid(), "ppid": os.getppid(),
-                                                  "host": socket.gethostname()}),
-        "native": False,  # (whether compiled per-tick modules ran: the compiled hot path was removed; always false)
-        "startup_s": core.startup_s,  # the coordinator process's start to tick 0 (every process up)
-        "cpu_steal_fraction": cpu_steal,  # of the coordinator's host, over the tick loop (coordinator/steal.py)
-        "truth_resends": c.resends,
-        "ignored_messages": c.ignored,
-        "query_retries": per_agent(lambda r: r.stats.get("retries")),  # recovery queries (lockstep)
-        "profile_us_per_tick": {"coordinator": profile},
-        "recording": recording_table(core),
-        "recording_parts": [],  # (one recorder writes recording.rrd: there are no per-process parts to merge)
-    })
-    if core.mode == "realtime":
-        integrated = {i: core.lost_at.get(i, core.k) for i in ids}
-        summary.update(realtime_tables(ids, reports, c.command_latency_ms, c.loop_jitter_ms, c.stale_commands,
-                                       integrated))
-    return summary
+    summary = DistributedSummary(
+        **base,
+        spec_path=str(Path(spec_source).resolve()) if spec_source else None,
+        mode=core.mode,
+        run_id=run_id,
+        completed=core.completed,
+        status="completed" if stop is None else stop.status,
+        error=None if stop is None else stop.message,
+        on_agent_loss=core.spec.run.on_agent_loss,
+        lost_agents={str(i): k for i, k in sorted(core.lost_at.items())},
+        lost_readings=per_agent(lambda r: r.lost_readings),
+        rejected_messages={"coordinator": c.rejected,
+                           **{agent_key(i): (reports[i].rejected if i in reports else None) for i in ids}},
+        processes=process_table(ids, reports, {"pid": os.getpid(), "ppid": os.getppid(),
+                                               "host": socket.gethostname()}),
+        native=False,  # (whether compiled per-tick modules ran: there are none; kept for old readers)
+        startup_s=core.startup_s,  # the coordinator process's start to tick 0 (every process up)
+        cpu_steal_fraction=cpu_steal,  # of the coordinator's host, over the tick loop (coordinator/steal.py)
+        truth_resends=c.resends,
+        ignored_messages=c.ignored,
+        query_retries=per_agent(lambda r: r.stats.get("retries")),  # recovery queries (lockstep)
+        profile_us_per_tick={"coordinator": profile},
+        recording=recording_table(core),
+        recording_parts=[],  # (one recorder writes recording.rrd: there are no per-process parts to merge)
+    )
+    if core.mode != "realtime":
+        return summary
+    integrated = {i: core.lost_at.get(i, core.k) for i in ids}
+    return RealtimeSummary(**summary, **realtime_tables(ids, reports, c.command_latency_ms, c.loop_jitter_ms,
+                                                        c.stale_commands, integrated))

@@ -137,8 +137,8 @@ def measure(
     drift = float(np.linalg.norm(pt[-1].mean(axis=0) - pt[0].mean(axis=0)) / span) if span > 0 else None
 
     summary = summarise(
-        model, target, t[[0, -1]], p[[0, -1]], backend="sweep", predicted_rate=0.0, predicted_rate_discrete=0.0,
-        reflected=None, wall_time_s=0.0, ticks=0,
+        model, target, t[[0, -1]], p[[0, -1]], backend="reference", predicted_rate=0.0, predicted_rate_discrete=0.0,
+        reflected=None, wall_time_s=0.0, ticks=0,  # (only `converged` is read)
     )
     converged = bool(summary["converged"])
 

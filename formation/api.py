@@ -20,7 +20,6 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -32,6 +31,7 @@ from formation.law_check import LawReport, check_law
 from formation.plugins import load_spec, parse_spec, register_law
 from formation.reference import Trajectory
 from formation.spec import FormationSpec
+from formation.summary import Summary
 
 __all__ = ["Simulation", "check_law", "list_dynamics", "list_laws", "load_spec", "parse_spec", "register_law",
            "simulate"]
@@ -45,7 +45,7 @@ class Simulation:
     spec: FormationSpec
     analysis: Analysis
     trajectory: Trajectory
-    summary: dict[str, Any]
+    summary: Summary
 
 
 def simulate(spec: FormationSpec | str | Path, *, ticks: int | None = None, stride: int = 1,

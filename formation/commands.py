@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -137,7 +138,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     return 0
 
 
-def print_summary(summary: dict[str, Any], out: Path) -> None:
+def print_summary(summary: Mapping[str, Any], out: Path) -> None:
     rows = [
         ("backend", summary["backend"]),
         ("ticks", f"{summary['ticks']}  ({summary['ticks_per_s'] or 0:.0f} ticks/s)"),

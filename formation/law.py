@@ -132,20 +132,30 @@ class Law(Plugin, ABC):
         """Floats in the exchange vector of an agent with ``degree`` neighbours (default 0)."""
         return 0
 
-    @abstractmethod
     def tables(self, model: Layout, target: FloatArray | None) -> Tables:
-        """The constant per-agent data for ``model`` (``target`` (n, d) if :attr:`needs_target`)."""
+        """The constant per-agent data for ``model`` (``target`` (n, d) if :attr:`needs_target`;
+        default: none)."""
+        return Tables({}, {})
 
     def initial_exchange(self, tables: Tables, lengths: IntArray) -> FloatArray:
         """``x_i(0)`` of every agent, (n, L) zero-padded (default: zeros)."""
         return np.zeros((lengths.shape[0], int(lengths.max(initial=0))))
 
-    @abstractmethod
     def batch(self, tables: Tables, z: FloatArray, valid: BoolArray, exchange: FloatArray,
               neighbour_exchange: FloatArray) -> tuple[FloatArray, FloatArray]:
         """Commands of every agent: ``z`` (n, K, d) m, zero in padded slots; ``valid`` (n, K);
         ``exchange`` (n, L) own ``x_i(k)``; ``neighbour_exchange`` (n, K, L), zero in padded slots.
-        Returns ``u`` (n, d) m/s in each agent's frame and ``x(k+1)`` (n, L)."""
+        Returns ``u`` (n, d) m/s in each agent's frame and ``x(k+1)`` (n, L).
+
+        Optional, for speed: a law that does not define it is evaluated by
+        :meth:`BoundLaw.command` as the loop of :meth:`agent` over the agents, which equals the
+        per-agent form by construction (:meth:`has_batch` says which)."""
+        raise NotImplementedError(f"law {self.name!r} has no batched form (BoundLaw.command loops over agent)")
+
+    @classmethod
+    def has_batch(cls) -> bool:
+        """Whether the law defines its own batched form (else :meth:`BoundLaw.command` derives it)."""
+        return cls.batch is not Law.batch
 
     @abstractmethod
     def agent(self, tables: AgentTables, z: Vectors, exchange: Exchange,
@@ -226,8 +236,27 @@ class BoundLaw:
 
     def command(self, z: FloatArray, exchange: FloatArray,
                 neighbour_exchange: FloatArray) -> tuple[FloatArray, FloatArray]:
-        """:meth:`Law.batch` for every agent: ``u`` (n, d) and ``x(k+1)`` (n, L)."""
-        return self.law.batch(self.tables, z, self.valid, exchange, neighbour_exchange)
+        """Every agent's command ``u`` (n, d) and ``x(k+1)`` (n, L): :meth:`Law.batch`, or for a law
+        with the per-agent form only, :meth:`Law.agent` of each agent in turn on its real slots
+        (the same floats an agent process computes, so equal to it by construction)."""
+        if self.law.has_batch():
+            return self.law.batch(self.tables, z, self.valid, exchange, neighbour_exchange)
+        n, d = z.shape[0], z.shape[2]
+        u = np.zeros((n, d))
+        nxt = np.zeros((n, self.exchange_width))
+        for i, a in enumerate(self.agents):
+            k = len(a.neighbour_exchange_lengths)
+            own = tuple(exchange[i, : a.exchange_length].tolist())
+            theirs = [tuple(neighbour_exchange[i, s, :m].tolist()) for s, m in enumerate(a.neighbour_exchange_lengths)]
+            ui, xi = a.step(z[i, :k].tolist(), own, theirs)
+            u[i] = ui
+            nxt[i, : len(xi)] = xi
+        return u, nxt
+
+    @cached_property
+    def agents(self) -> tuple[AgentLaw, ...]:
+        """The per-agent law of every row (:meth:`agent`)."""
+        return tuple(self.agent(i) for i in range(self.degrees.shape[0]))
 
     def agent(self, i: int) -> AgentLaw:
         """The per-agent law of row ``i`` (agent ``ids[i]``)."""

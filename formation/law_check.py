@@ -6,11 +6,13 @@ when it fails, says what it saw and the likely cause. The checks (:func:`check_l
 * **parameters**: the law can be made with its defaults (every default is valid);
 * **forms agree**: the batched form (the reference) and the per-agent form (the agent process)
   give the same commands and next exchange vectors *to the last bit* (IEEE equality), on random
-  formations in every dimension the law exists in, with random measurements and exchanges;
+  formations in every dimension the law exists in, with random measurements and exchanges (a
+  law that writes only the per-agent form gets the loop over its agents as its batched form,
+  equal by construction: the check says so);
 * **outputs**: shapes and types (a list of d Python floats, a tuple of the declared length),
   finite values;
 * **padding**: extra padded neighbour slots (``z = 0``, zero tables and exchange,
-  ``valid = False``) change nothing, bit for bit;
+  ``valid = False``) change nothing, bit for bit (a law's own batched form only);
 * **determinism**: a second law made from the same name, bound to the same formation, and a
   second evaluation of the same agent give the same bits (no hidden state, no randomness);
 * **frame invariance** (Lemma 2), where the law claims it: for every agent without a compass,
@@ -212,15 +214,8 @@ def _check_forms(report: LawReport, law: Law, name: str, fresh: Callable[[], Law
                                                        "random numbers; state belongs in its exchange vector "
                                                        "(formation.law), noise in the sensor's seeded streams")
                 counts["agents"] += 1
-            pt, pz, pv, pn = _padded(bound.tables, z, model.slot_valid, neighbour, 2)
-            pu, px = law.batch(pt, pz, pv, own, pn)
-            if not (np.array_equal(pu, u) and np.array_equal(px, nxt)):
-                bad = int(np.flatnonzero(np.any(pu != u, axis=1) | np.any(px != nxt, axis=1))[0]) \
-                    if pu.shape == u.shape and px.shape == nxt.shape else 0
-                failures.setdefault("padding", f"two more padded neighbour slots (z = 0, zero tables and exchange, "
-                                               f"valid = False) change the result of agent {int(model.ids[bad])} "
-                                               f"({where}): a padded slot must contribute exactly nothing; mask the "
-                                               "slot's term with `valid` (or make it vanish at zero)")
+            if law.has_batch():
+                _check_padding(failures, law, bound, model, z, own, neighbour, u, nxt, where)
             other = bind_law(model, fresh(), target if law.needs_target else None)
             u2, x2 = other.command(z, own, neighbour)
             if not (np.array_equal(u2, u) and np.array_equal(x2, nxt)):
@@ -230,9 +225,13 @@ def _check_forms(report: LawReport, law: Law, name: str, fresh: Callable[[], Law
             if law.frame_invariant:
                 invariance_agents += _check_invariance(failures, law, bound, model, z, own, neighbour, u, nxt, rng,
                                                        where)
-    for check, text in (("forms agree", f"batched == per-agent to the last bit, {'- and '.join(map(str, dims))}-D, "
-                                        f"{counts['formations']} random formations, {counts['agents']} agents"),
-                        ("padding", "two more padded slots per agent change nothing, bit for bit"),
+    forms = (f"batched == per-agent to the last bit, {'- and '.join(map(str, dims))}-D, "
+             f"{counts['formations']} random formations, {counts['agents']} agents") if law.has_batch() else \
+        (f"per-agent form only: the batched form is its loop over the agents, equal by construction; outputs "
+         f"checked on {counts['formations']} random formations, {counts['agents']} agents")
+    padding = "two more padded slots per agent change nothing, bit for bit" if law.has_batch() else \
+        "the per-agent form sees its real slots only"
+    for check, text in (("forms agree", forms), ("padding", padding),
                         ("determinism", "a second law and a second evaluation give the same bits")):
         key = "forms" if check == "forms agree" else check
         report.add(check, "fail" if key in failures else "ok", failures.get(key, text))
@@ -245,6 +244,20 @@ def _check_forms(report: LawReport, law: Law, name: str, fresh: Callable[[], Law
     else:
         report.add("frame invariance", "ok", f"u(Qz) = Q u(z) and the same next exchange, to {INVARIANCE_TOL:g} "
                                              f"relative, for {invariance_agents} agents without a compass (Lemma 2)")
+
+
+def _check_padding(failures: dict[str, str], law: Law, bound: BoundLaw, model: FormationModel, z: FloatArray,
+                   own: FloatArray, neighbour: FloatArray, u: FloatArray, nxt: FloatArray, where: str) -> None:
+    """Two more padded slots per agent change nothing (a law's own batched form only)."""
+    pt, pz, pv, pn = _padded(bound.tables, z, model.slot_valid, neighbour, 2)
+    pu, px = law.batch(pt, pz, pv, own, pn)
+    if not (np.array_equal(pu, u) and np.array_equal(px, nxt)):
+        bad = int(np.flatnonzero(np.any(pu != u, axis=1) | np.any(px != nxt, axis=1))[0]) \
+            if pu.shape == u.shape and px.shape == nxt.shape else 0
+        failures.setdefault("padding", f"two more padded neighbour slots (z = 0, zero tables and exchange, "
+                                       f"valid = False) change the result of agent {int(model.ids[bad])} "
+                                       f"({where}): a padded slot must contribute exactly nothing; mask the "
+                                       "slot's term with `valid` (or make it vanish at zero)")
 
 
 def _check_invariance(failures: dict[str, str], law: Law, bound: BoundLaw, model: FormationModel, z: FloatArray,

@@ -5,13 +5,12 @@ All functions take world-frame positions; ``(T, n, d)`` arrays are trajectories.
 
 from __future__ import annotations
 
-from typing import Any
-
 import numpy as np
 from numpy.typing import NDArray
 
 from formation.model import FormationModel
 from formation.rigidity import edge_vectors, procrustes_align
+from formation.summary import Backend, Summary
 
 FloatArray = NDArray[np.float64]
 
@@ -93,10 +92,11 @@ def measured_rate(t: FloatArray, err: FloatArray, floor: float = 1e-11) -> float
 
 def summarise(
     model: FormationModel, target: FloatArray, t: FloatArray, trajectory: FloatArray, *,
-    backend: str, predicted_rate: float, predicted_rate_discrete: float,
+    backend: Backend, predicted_rate: float, predicted_rate_discrete: float,
     reflected: FloatArray | None, wall_time_s: float, ticks: int,
-) -> dict[str, Any]:
-    """The ``summary.json`` contract (see README): world-frame results ordered as ``ids``."""
+) -> Summary:
+    """The ``summary.json`` contract (:class:`formation.summary.Summary`): world-frame results
+    ordered as ``ids``."""
     spec = model.spec
     final = trajectory[-1]
     err = target_errors(model, target, trajectory)

@@ -13,7 +13,7 @@ import json
 import math
 import os
 import tempfile
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -76,7 +76,7 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
         tmp.write_bytes(data)
 
 
-def write_summary(out: Path, summary: dict[str, Any]) -> Path:
+def write_summary(out: Path, summary: Mapping[str, Any]) -> Path:
     """Write ``summary.json`` (pretty, strict JSON)."""
     path = out / SUMMARY
     atomic_write_bytes(path, (json.dumps(_clean(summary), indent=2, allow_nan=False) + "\n").encode())

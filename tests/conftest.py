@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import json
 import os
 import signal
 import subprocess
@@ -14,6 +15,7 @@ from typing import Any, NoReturn
 import pytest
 
 from formation.cli import main
+from formation.summary import check as check_summary
 from tests.tomlwriter import dumps
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -24,6 +26,21 @@ SPECS = ROOT / "specs"
 # interrupted. A handler (unlike SIG_IGN) is reset to the default in every child at exec.
 if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
     signal.signal(signal.SIGINT, signal.default_int_handler)
+
+
+@pytest.fixture(autouse=True)
+def every_summary_validates(request: pytest.FixtureRequest) -> Iterator[None]:
+    """After every test that used ``tmp_path``: each ``summary.json`` under it is valid against the
+    typed record of :mod:`formation.summary` (its fields, their types, fractions in [0, 1])."""
+    tmp: Path | None = request.getfixturevalue("tmp_path") if "tmp_path" in request.fixturenames else None
+    yield
+    if tmp is None:
+        return
+    for path in sorted(tmp.rglob("summary.json")):
+        try:
+            check_summary(json.loads(path.read_text()))
+        except ValueError as err:  # msgspec.ValidationError and json.JSONDecodeError are ValueErrors
+            pytest.fail(f"{path.relative_to(tmp)} does not match formation/summary.py: {err}", pytrace=False)
 
 
 def spec_dict(name: str) -> dict[str, Any]:

@@ -81,3 +81,52 @@ def test_the_readme_example_runs(tmp_path: Path, monkeypatch: pytest.MonkeyPatch
     assert isinstance(summary, dict)
     assert summary["backend"] == "zenoh"
     assert summary["ticks"] == 200
+
+
+def readme_law() -> str:
+    """The README's ``Rendezvous`` class, as a module of its own."""
+    code = readme_example()
+    start = code.index("class Rendezvous(Law):")
+    end = code.index("\n\n\n", start)
+    return "import formation\nfrom formation.law import Law\n\n\n" + code[start:end] + "\n"
+
+
+def test_the_readme_law_defines_only_its_per_agent_form() -> None:
+    tree = __import__("ast").parse(readme_law())
+    (cls,) = [node for node in tree.body if getattr(node, "name", "") == "Rendezvous"]
+    methods = [node.name for node in cls.body if node.__class__.__name__ == "FunctionDef"]
+    assert methods == ["agent"]
+
+
+@pytest.mark.slow
+def test_the_readme_law_as_a_file_runs_with_simulate_check_law_and_run(tmp_path: Path) -> None:
+    """The per-agent form only: the reference's batch is derived from it, so a lockstep run equals
+    the reference bit for bit, and the centroid (1.75, 1.75) is where rendezvous ends (theory)."""
+    (tmp_path / "rendezvous.py").write_text(readme_law())
+    doc = spec_dict("rectangle_2d")
+    doc["control"] = {"law": "rendezvous.py:Rendezvous", "shape_gain": 2.0}
+    doc["run"]["duration"] = 1.5
+    doc["orientation"] = []
+    spec = tmp_path / "rendezvous.toml"
+    spec.write_text(dumps(doc))
+
+    def run(*args: str) -> subprocess.CompletedProcess[str]:
+        return subprocess.run([sys.executable, "-m", "formation", *args], capture_output=True, text=True,
+                              cwd=tmp_path, timeout=240)  # (generous: 4 agent processes on a loaded 2-core machine)
+
+    checked = run("check-law", "rendezvous.py:Rendezvous")
+    assert checked.returncode == 0, checked.stdout + checked.stderr
+    assert "per-agent form only" in checked.stdout
+    simulated = run("simulate", str(spec), "--out", "ref", "--no-record", "--quiet")
+    assert simulated.returncode == 0, simulated.stderr
+    ran = run("run", str(spec), "--out", "dist", "--no-record", "--quiet", "--port", str(free_port(within=PORTS)))
+    assert ran.returncode == 0, ran.stderr
+    ref, dist = np.load(tmp_path / "ref/trajectory.npz"), np.load(tmp_path / "dist/trajectory.npz")
+    np.testing.assert_array_equal(dist["p"], ref["p"])
+    p0 = np.array([a["position"] for a in doc["agents"]])
+    # the world velocities sum to k sum_ij (p_j - p_i) = 0: the centroid stays; the spread decays as
+    # exp(-k lambda_2 t) with lambda_2 = 2 (the rectangle's graph, K4 without one edge), k = 2, t = 1.5 s
+    centre = p0.mean(axis=0)
+    np.testing.assert_allclose(ref["p"][-1].mean(axis=0), centre, atol=1e-12)
+    spread = np.abs(ref["p"][-1] - centre).max() / np.abs(p0 - centre).max()
+    assert spread < 2 * np.exp(-2 * 2 * 1.5), spread
