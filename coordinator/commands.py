@@ -8,6 +8,7 @@ from typing import Any
 
 from formation.errors import RunError, UsageError
 from formation.extensions import load_recorder
+from formation.spec import MODES
 from transport.flags import add_record_flags, add_router_tls_flags, add_session_flags, require_recording, secure_options
 from transport.keys import KeySpace, check_run_id
 from transport.session import DEFAULT_LEASE_MS, DEFAULT_ROUTER_LISTEN
@@ -34,7 +35,7 @@ def register(sub: Any) -> None:
     p.add_argument("--port", type=int, metavar="N",
                    help="port of the local router (default: a free one in 28000-32767, below the kernel's "
                         "ephemeral range)")
-    p.add_argument("--mode", choices=("lockstep", "realtime"), help="timing mode (default: the spec's run.mode)")
+    p.add_argument("--mode", choices=MODES, help="timing mode (default: the spec's run.mode)")
     p.add_argument("--run-id", metavar="ID", help="namespace of the run's keys (default: a fresh random id)")
     p.add_argument("--no-record", action="store_true", help="do not write recording.rrd")
     p.add_argument("--quiet", action="store_true", help="no progress bar and no summary table")
@@ -81,7 +82,7 @@ def register(sub: Any) -> None:
     p.add_argument("spec", metavar="SPEC", help="formation spec file (.toml)")
     p.add_argument("--out", required=True, metavar="DIR", help="output directory (created if missing)")
     add_session_flags(p)
-    p.add_argument("--mode", choices=("lockstep", "realtime"), help="timing mode (default: the spec's run.mode)")
+    p.add_argument("--mode", choices=MODES, help="timing mode (default: the spec's run.mode)")
     add_record_flags(p, "use no recorder, even with --recorder")
     p.add_argument("--wait-agents", type=float, default=60.0, metavar="SECONDS",
                    help="how long to wait for every agent before tick 0 (default 60)")

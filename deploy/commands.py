@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import Any
 
 from formation.errors import UsageError
+from formation.spec import MODES
 from transport.flags import add_router_tls_flags
 
 
@@ -25,7 +26,7 @@ def register(sub: Any) -> None:
     p.add_argument("--out", metavar="FILE", default=None, help="write the compose file to FILE instead of stdout")
     p.add_argument("--image", metavar="NAME", default=None,
                    help="image tag of every service (default formation-emulator:latest)")
-    p.add_argument("--mode", choices=("lockstep", "realtime"), default=None,
+    p.add_argument("--mode", choices=MODES, default=None,
                    help="timing mode passed to the coordinator (default: the spec's run.mode)")
     p.add_argument("--run-id", metavar="ID", default=None,
                    help="run id of the stack (default compose-<spec name>); outputs go to ./runs/ID/")

@@ -70,7 +70,7 @@ def install_info() -> dict[str, Any]:
         direct = ""
     editable = '"editable": true' in direct
     libraries: dict[str, str | None] = {}
-    for name in ("numpy", "scipy", "eclipse-zenoh", "rerun-sdk", "msgpack", "dask", "distributed"):
+    for name in ("numpy", "scipy", "eclipse-zenoh", "rerun-sdk", "msgpack", "msgspec", "dask", "distributed"):
         try:
             libraries[name] = version(name)
         except PackageNotFoundError:

@@ -37,6 +37,8 @@ from typing import Any, NamedTuple
 
 import msgpack
 
+from formation.spec import MODES, Mode
+
 #: Version of the message schema; a message with another version is rejected. Version 2: positions
 #: are published every tick (with a send time and an optional exchange vector), not served to
 #: queries only, and the per-tick messages are binary records.
@@ -52,8 +54,7 @@ MAX_SMALL_PAYLOAD = 64 * 1024
 MAX_REPORT_PAYLOAD = 8 * 1024 * 1024
 #: Control operations.
 CONTROL_OPS = ("end", "abort", "lost")
-#: Timing modes carried by the truth feed (the record stores the index).
-MODES = ("lockstep", "realtime")
+#: Timing modes carried by the truth feed (the record stores the index into :data:`formation.spec.MODES`).
 #: Message kinds of the binary records (byte 1).
 KIND_TRUTH, KIND_POSITION, KIND_COMMAND = 1, 2, 3
 #: The records' common header: version, kind, d, a length (truth: state floats; position:
@@ -81,7 +82,7 @@ class Truth(NamedTuple):
     position: tuple[float, ...]
     sent: float
     lost: tuple[int, ...] = ()
-    mode: str = "lockstep"
+    mode: Mode = "lockstep"
     state: tuple[float, ...] = ()
 
 

@@ -28,6 +28,7 @@ import msgpack
 import numpy as np
 from numpy.typing import NDArray
 
+from formation.spec import MODES, Mode
 from protocol.codec import MAX_AGENT_ID, SCHEMA_VERSION, VALUE_LIMIT, MessageError
 
 #: Most rows per message.
@@ -113,7 +114,7 @@ class WorldBuffer(_Rows):
     """The coordinator's rows of world truth (``n`` agents, ``d`` dims, ``state`` floats of state
     beyond position per agent: column ``s`` and header ``ns`` only when ``state`` > 0)."""
 
-    def __init__(self, n: int, d: int, wall_offset: float, mode: str = "lockstep", batch_ticks: int = BATCH_TICKS,
+    def __init__(self, n: int, d: int, wall_offset: float, mode: Mode = "lockstep", batch_ticks: int = BATCH_TICKS,
                  batch_s: float = BATCH_S, state: int = 0) -> None:
         header: dict[str, Any] = {"na": n, "d": d, "m": mode}
         if state:
@@ -181,7 +182,7 @@ class WorldRows:
     p: FloatArray
     wall: FloatArray
     frozen: tuple[int, ...]
-    mode: str = "lockstep"
+    mode: Mode = "lockstep"
     s: FloatArray | None = None
 
 
@@ -251,12 +252,12 @@ def decode_world(data: bytes, n: int, d: int, state: int = 0) -> WorldRows:
     state beyond position each (MessageError otherwise)."""
     doc = _unpack_batch(data, "world", {"na": n, "d": d, **({"ns": state} if state else {})})
     mode = doc.get("m")
-    if mode not in ("lockstep", "realtime"):
-        raise MessageError(f"world: field 'm': expected 'lockstep' or 'realtime', got {mode!r:.20}")
+    if mode not in MODES:
+        raise MessageError(f"world: field 'm': expected {' or '.join(map(repr, MODES))}, got {mode!r:.20}")
     frozen = doc.get("frozen", [])
     if type(frozen) is not list or len(frozen) > n or any(type(x) is not int or x < 1 for x in frozen):
         raise MessageError(f"world: field 'frozen': expected a list of agent ids, got {frozen!r:.40}")
     c = _columns(doc, "world", world_columns(n, d, state))
     _check_values("world", c["ticks"], c["wall"], p=c["p"], **({"s": c["s"]} if state else {}))
     return WorldRows(doc["seq"], c["ticks"].astype(np.int64), c["p"].astype(np.float64), c["wall"].astype(np.float64),
-                     tuple(frozen), str(mode), c["s"].astype(np.float64) if state else None)
+                     tuple(frozen), MODES[MODES.index(mode)], c["s"].astype(np.float64) if state else None)

@@ -16,7 +16,7 @@ import pytest
 from formation.model import FormationModel, compile_model
 from formation.plugins import load_spec
 from formation.reference import simulate
-from formation.spec import DelaySpec, LossSpec, RunSpec
+from formation.spec import DelaySpec, LossSpec, Mode, RunSpec
 from protocol import codec
 from protocol.agent import (
     COORDINATOR_GRACE_S,
@@ -49,7 +49,7 @@ def core_of(model: FormationModel, **kw: Any) -> AgentCore:
     return core
 
 
-def truth(model: FormationModel, k: int, p: Any, mode: str = "lockstep", sent: float = 1000.0,
+def truth(model: FormationModel, k: int, p: Any, mode: Mode = "lockstep", sent: float = 1000.0,
           agent: int = AGENT, lost: tuple[int, ...] = ()) -> bytes:
     return codec.encode(codec.Truth(k, agent, tuple(float(x) for x in p), sent, lost, mode))
 
