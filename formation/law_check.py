@@ -154,6 +154,63 @@ def _padded(tables: Tables, z: FloatArray, valid: NDArray[np.bool_], neighbour: 
     return Tables({k: pad(v) for k, v in tables.slots.items()}, tables.agents), pad(z), pad(valid), pad(neighbour)
 
 
+def _batched_outputs(bound: BoundLaw, model: FormationModel, z: FloatArray, own: FloatArray,
+                     neighbour: FloatArray, where: str) -> tuple[FloatArray, FloatArray]:
+    """Every agent's command and next exchange (:meth:`BoundLaw.command`), their shapes checked."""
+    form = "the batched form" if bound.law.has_batch() else "the per-agent form, looped over the agents,"
+    try:
+        u, nxt = bound.command(z, own, neighbour)
+    except Exception as err:
+        raise _Failed(f"outputs: {form} raised {type(err).__name__}: {err} ({where})") from None
+    n, d, L = model.n, model.d, bound.exchange_width
+    u, nxt = np.asarray(u), np.asarray(nxt)
+    if u.shape != (n, d) or u.dtype != np.float64:
+        raise _Failed(f"outputs: {form} returned u of shape {u.shape} ({u.dtype}), expected "
+                      f"(n, d) = ({n}, {d}) float64: one command per agent, in its own frame ({where})")
+    if nxt.shape != (n, L):
+        raise _Failed(f"outputs: {form} returned the next exchange of shape {nxt.shape}, "
+                      f"expected (n, L) = ({n}, {L}) as exchange_length declares ({where})")
+    if not np.all(np.isfinite(u)) or not np.all(np.isfinite(nxt)):
+        raise _Failed(f"outputs: non-finite command or exchange on random inputs ({where}): a division "
+                      "by a norm or a distance that can be zero? guard it (see formation/laws/bearing.py)")
+    return u, nxt
+
+
+def _check_agent(failures: dict[str, str], bound: BoundLaw, model: FormationModel, i: int, z: FloatArray,
+                 own: FloatArray, neighbour: FloatArray, u: FloatArray, nxt: FloatArray, where: str) -> None:
+    """Agent ``i``'s per-agent form: its outputs' types, equal to row ``i`` of the batch, deterministic."""
+    d = model.d
+    a = bound.agent(i)
+    k = int(model.degrees[i])
+    zi = z[i, :k].tolist()
+    xi = tuple(own[i, : a.exchange_length].tolist())
+    ni = [tuple(neighbour[i, s, :m].tolist()) for s, m in enumerate(a.neighbour_exchange_lengths)]
+    ui, xn = a.step(zi, xi, ni)
+    agent_id = int(model.ids[i])
+    if not (isinstance(ui, list) and len(ui) == d and all(type(x) is float for x in ui)):
+        raise _Failed(f"outputs: the per-agent form returned u = {ui!r} for agent {agent_id}: expected a "
+                      f"list of {d} Python floats (not numpy scalars or an array: they go on the wire)")
+    if not (isinstance(xn, tuple) and len(xn) == a.exchange_length and all(type(x) is float for x in xn)):
+        raise _Failed(f"outputs: the per-agent form returned the next exchange {xn!r} for agent "
+                      f"{agent_id}: expected a tuple of exchange_length = {a.exchange_length} "
+                      "Python floats")
+    if ui != u[i].tolist():
+        failures.setdefault("forms", f"the batched and per-agent commands differ for agent {agent_id} "
+                                     f"({where}): {_first_difference(ui, u[i].tolist())}; "
+                                     f"{SAME_OPERATIONS}")
+    if list(xn) != nxt[i, : a.exchange_length].tolist():
+        failures.setdefault("forms", f"the batched and per-agent next exchanges differ for agent "
+                                     f"{agent_id} ({where}): "
+                                     f"{_first_difference(xn, nxt[i, : a.exchange_length].tolist())}; "
+                                     f"{SAME_OPERATIONS}")
+    again = a.step(zi, xi, ni)
+    if again != (ui, xn):
+        failures.setdefault("determinism", f"two per-agent evaluations of agent {agent_id} on the same "
+                                           f"inputs differ ({where}): the law keeps hidden state or draws "
+                                           "random numbers; state belongs in its exchange vector "
+                                           "(formation.law), noise in the sensor's seeded streams")
+
+
 def _check_forms(report: LawReport, law: Law, name: str, fresh: Callable[[], Law]) -> None:
     """Forms agree, outputs, padding, determinism, frame invariance: over random formations."""
     dims = [d for d in (2, 3) if d in law.dimensions]
@@ -167,52 +224,10 @@ def _check_forms(report: LawReport, law: Law, name: str, fresh: Callable[[], Law
             bound = bind_law(model, law, target if law.needs_target else None)
             z, own, neighbour = _inputs(bound, model, rng)
             where = f"{d}-D formation {seed}"
-            try:
-                u, nxt = bound.command(z, own, neighbour)
-            except Exception as err:
-                raise _Failed(f"outputs: the batched form raised {type(err).__name__}: {err} ({where})") from None
-            n, L = model.n, bound.exchange_width
-            u, nxt = np.asarray(u), np.asarray(nxt)
-            if u.shape != (n, d) or u.dtype != np.float64:
-                raise _Failed(f"outputs: the batched form returned u of shape {u.shape} ({u.dtype}), expected "
-                              f"(n, d) = ({n}, {d}) float64: one command per agent, in its own frame ({where})")
-            if nxt.shape != (n, L):
-                raise _Failed(f"outputs: the batched form returned the next exchange of shape {nxt.shape}, "
-                              f"expected (n, L) = ({n}, {L}) as exchange_length declares ({where})")
-            if not np.all(np.isfinite(u)) or not np.all(np.isfinite(nxt)):
-                raise _Failed(f"outputs: non-finite command or exchange on random inputs ({where}): a division "
-                              "by a norm or a distance that can be zero? guard it (see formation/laws/bearing.py)")
+            u, nxt = _batched_outputs(bound, model, z, own, neighbour, where)
             counts["formations"] += 1
-            for i in range(n):
-                a = bound.agent(i)
-                k = int(model.degrees[i])
-                zi = z[i, :k].tolist()
-                xi = tuple(own[i, : a.exchange_length].tolist())
-                ni = [tuple(neighbour[i, s, :m].tolist()) for s, m in enumerate(a.neighbour_exchange_lengths)]
-                ui, xn = a.step(zi, xi, ni)
-                agent_id = int(model.ids[i])
-                if not (isinstance(ui, list) and len(ui) == d and all(type(x) is float for x in ui)):
-                    raise _Failed(f"outputs: the per-agent form returned u = {ui!r} for agent {agent_id}: expected a "
-                                  f"list of {d} Python floats (not numpy scalars or an array: they go on the wire)")
-                if not (isinstance(xn, tuple) and len(xn) == a.exchange_length and all(type(x) is float for x in xn)):
-                    raise _Failed(f"outputs: the per-agent form returned the next exchange {xn!r} for agent "
-                                  f"{agent_id}: expected a tuple of exchange_length = {a.exchange_length} "
-                                  "Python floats")
-                if ui != u[i].tolist():
-                    failures.setdefault("forms", f"the batched and per-agent commands differ for agent {agent_id} "
-                                                 f"({where}): {_first_difference(ui, u[i].tolist())}; "
-                                                 f"{SAME_OPERATIONS}")
-                if list(xn) != nxt[i, : a.exchange_length].tolist():
-                    failures.setdefault("forms", f"the batched and per-agent next exchanges differ for agent "
-                                                 f"{agent_id} ({where}): "
-                                                 f"{_first_difference(xn, nxt[i, : a.exchange_length].tolist())}; "
-                                                 f"{SAME_OPERATIONS}")
-                again = a.step(zi, xi, ni)
-                if again != (ui, xn):
-                    failures.setdefault("determinism", f"two per-agent evaluations of agent {agent_id} on the same "
-                                                       f"inputs differ ({where}): the law keeps hidden state or draws "
-                                                       "random numbers; state belongs in its exchange vector "
-                                                       "(formation.law), noise in the sensor's seeded streams")
+            for i in range(model.n):
+                _check_agent(failures, bound, model, i, z, own, neighbour, u, nxt, where)
                 counts["agents"] += 1
             if law.has_batch():
                 _check_padding(failures, law, bound, model, z, own, neighbour, u, nxt, where)

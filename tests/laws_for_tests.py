@@ -84,7 +84,7 @@ class GlobalState(Displacement):
 
     def __init__(self, *args: object, **kwargs: object) -> None:
         super().__init__(*args, **kwargs)  # type: ignore[arg-type]
-        self.values["shape_gain"] = self.shape_gain * (1.0 + 1e-9 * next(_instances))
+        self.values["shape_gain"] = float(self.values["shape_gain"]) * (1.0 + 1e-9 * next(_instances))
 
 
 class NumpyScalars(Displacement):
