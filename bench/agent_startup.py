@@ -20,13 +20,14 @@ import statistics
 import subprocess
 import sys
 import tempfile
-import tomllib
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
+from formation.plugins import load_spec, with_law
+from formation.spec_toml import dump_spec
 
-from tests.tomlwriter import dumps  # noqa: E402
+ROOT = Path(__file__).resolve().parent.parent
+
+
 
 LAWS = ("sun2017", "displacement", "bearing", "orientation-alignment")
 
@@ -51,16 +52,15 @@ def main() -> int:
     parser.add_argument("--spec", default=str(ROOT / "specs" / "rectangle_2d.toml"))
     parser.add_argument("--repeat", type=int, default=7)
     args = parser.parse_args()
-    doc = tomllib.loads(Path(args.spec).read_text())
+    spec = load_spec(args.spec)
     samples: dict[str, list[tuple[float, float]]] = {law: [] for law in LAWS}
     with tempfile.TemporaryDirectory() as tmp:
         paths = {}
         for law in LAWS:
-            if law == "orientation-alignment" and doc["dimension"] != 2:
+            if law == "orientation-alignment" and spec.dimension != 2:
                 continue
-            doc["control"] = {"law": law}
             paths[law] = Path(tmp) / f"{law}.toml"
-            paths[law].write_text(dumps(doc))
+            paths[law].write_text(dump_spec(with_law(spec, law)))
         for _ in range(args.repeat):
             for law, path in paths.items():
                 import time

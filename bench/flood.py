@@ -10,7 +10,7 @@ interleaved (A B C A B C ... with ``--repeat``, the machine drifts):
 
 * ``quiet``: nobody else on the bus;
 * ``flood``: a run without ``--secure``; ``--lead-s`` after its tick 0 (its first
-  ``trajectory.npz`` checkpoint) a separate Zenoh client (``tests/flood_support.py``) puts garbage
+  ``trajectory.npz`` checkpoint) a separate Zenoh client (``transport/flood.py``) puts garbage
   on every key the agents, the coordinator and the recorder listen to, and queries their
   queryables with garbage, as fast as it can for ``--flood-s`` seconds;
 * ``secure``: the same flood against a ``--secure`` run; the client has no credentials, or an
@@ -47,25 +47,23 @@ import subprocess
 import sys
 import tempfile
 import time
-import tomllib
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
+from realtime import Watch, descendants
+from soak import sigterm_as_interrupt, stop_run
+
+from coordinator.launcher import new_run_id
+from formation.errors import SpecError
+from formation.outputs import atomic_write_bytes
+from formation.plugins import load_spec
+from formation.spec_toml import dump_spec
+from transport.flood import Flood, FloodReport
+from transport.keys import KeySpace
+from transport.processes import die_with_parent, router_port
+
 ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT / "bench"))
-sys.path.insert(0, str(ROOT))
-
-from realtime import Watch, descendants  # noqa: E402
-from soak import sigterm_as_interrupt, stop_run  # noqa: E402
-
-from coordinator.launcher import new_run_id  # noqa: E402
-from formation.errors import SpecError  # noqa: E402
-from formation.outputs import atomic_write_bytes  # noqa: E402
-from formation.plugins import load_spec  # noqa: E402
-from tests.flood_support import Flood, FloodReport  # noqa: E402
-from tests.tomlwriter import dumps  # noqa: E402
-from transport.keys import KeySpace  # noqa: E402
-from transport.processes import die_with_parent, router_port  # noqa: E402
 
 KINDS = ("quiet", "flood", "secure")
 #: Longest wait for a run's tick 0 (s): it only bounds a run that never starts.
@@ -74,10 +72,9 @@ START_TIMEOUT_S = 120.0
 
 def spec_copy(spec: Path, seconds: float, tmp: Path) -> Path:
     """``spec`` with ``run.duration = seconds``, in ``tmp``."""
-    doc = tomllib.loads(spec.read_text())
-    doc.setdefault("run", {})["duration"] = seconds
+    loaded = load_spec(spec)
     path = tmp / spec.name
-    path.write_text(dumps(doc))
+    path.write_text(dump_spec(loaded.with_overrides(run=replace(loaded.run, duration=seconds))))
     return path
 
 

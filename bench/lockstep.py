@@ -50,16 +50,14 @@ import time
 from pathlib import Path
 from typing import Any
 
+from formations import strip_spec
+
+from coordinator.steal import cpu_time, stolen_since
+from formation.model import compile_model
+from formation.plugins import load_spec
+from formation.reference import simulate
+
 ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT / "bench"))
-sys.path.insert(0, str(ROOT))
-
-from formations import strip_spec  # noqa: E402
-
-from coordinator.steal import cpu_time, stolen_since  # noqa: E402
-from formation.model import compile_model  # noqa: E402
-from formation.plugins import load_spec  # noqa: E402
-from formation.reference import simulate  # noqa: E402
 
 #: Ticks per run for 4 agents; larger formations run proportionally fewer (--scale multiplies).
 BASE_TICKS = 2000

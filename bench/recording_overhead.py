@@ -26,13 +26,11 @@ import tempfile
 import threading
 from pathlib import Path
 
+from realtime import descendants, role
+
+from recording.recorder import resident_mb
+
 ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT / "bench"))
-sys.path.insert(0, str(ROOT))
-
-from realtime import descendants, role  # noqa: E402
-
-from recording.recorder import resident_mb  # noqa: E402
 
 
 def run(spec: Path, out: Path, record: bool) -> tuple[float, dict[str, float]]:

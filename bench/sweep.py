@@ -31,10 +31,9 @@ import time
 from pathlib import Path
 from typing import Any
 
-ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
+from experiments.engines import DaskEngine, Engine, PoolEngine
 
-from experiments.engines import DaskEngine, Engine, PoolEngine  # noqa: E402
+ROOT = Path(__file__).resolve().parent.parent
 
 GRID = ["--noise", "0,0.01,0.02,0.05,0.1", "--delay", "0,2,5,10", "--no-report", "--quiet"]
 ENGINES = ("cluster", "pool")

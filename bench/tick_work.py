@@ -34,21 +34,19 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(ROOT / "bench"))
+from formations import strip_spec
 
-from formations import strip_spec  # noqa: E402
-
-from formation.model import FormationModel, compile_model  # noqa: E402
+from formation.model import FormationModel, compile_model
 from formation.plugins import (
     load_spec,
     with_dynamics,
 )
-from protocol import codec  # noqa: E402
-from protocol.agent import AgentCore, Publish  # noqa: E402
-from protocol.coordinator import CoordinatorCore, TruthOut  # noqa: E402
-from protocol.telemetry import TelemetryBuffer  # noqa: E402
+from protocol import codec
+from protocol.agent import AgentCore, Publish
+from protocol.coordinator import CoordinatorCore, TruthOut
+from protocol.telemetry import TelemetryBuffer
+
+ROOT = Path(__file__).resolve().parent.parent
 
 
 def load_model(spec_path: Path, dynamics: str | None) -> FormationModel:

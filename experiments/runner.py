@@ -33,12 +33,12 @@ from experiments.blas import single_threaded_blas
 from experiments.measure import DIVERGED, Measured, blown_up, measure
 from experiments.predict import Predicted
 from experiments.results import RunKey, format_cell
-from experiments.spec_toml import dump_spec
 from experiments.workers import current_worker, stop_requested, worker_slot
 from formation.errors import RunError
 from formation.model import FormationModel, compile_model
 from formation.outputs import TRAJECTORY
 from formation.spec import FormationSpec
+from formation.spec_toml import dump_spec
 from transport.processes import die_with_parent
 
 FloatArray = NDArray[np.float64]

@@ -1,6 +1,6 @@
 """A garbage flood on the bus of a real-time run: counted and survived in the open, shut out under ``--secure``.
 
-A separate Zenoh client (:class:`tests.flood_support.Flood`) puts garbage, as fast as it can, on
+A separate Zenoh client (:class:`transport.flood.Flood`) puts garbage, as fast as it can, on
 every key the agents, the coordinator and the recorder listen to, and queries their queryables
 with garbage, while a real-time ``formation run`` is in progress. Without ``--secure`` every
 process must count what it was sent (``rejected_messages``, the recorder's
@@ -33,8 +33,8 @@ import pytest
 from formation.analysis import analyse
 from formation.plugins import load_spec
 from tests.distributed_support import formation, new_run_id, stop, summary, wait_checkpoint
-from tests.flood_support import Flood, FloodReport
 from tests.tomlwriter import dumps
+from transport.flood import Flood, FloodReport
 from transport.keys import KeySpace
 from transport.processes import free_port
 

@@ -73,8 +73,8 @@ def test_a_points_model_reaches_the_runs_spec_and_its_toml() -> None:
     from dataclasses import replace
 
     from experiments.grid import NO_PATTERN, Point, apply_point
-    from experiments.spec_toml import dump_spec
     from formation.plugins import load_spec, parse_spec, with_dynamics
+    from formation.spec_toml import dump_spec
 
     spec = with_dynamics(load_spec(SPECS / "rectangle_2d.toml"), "unicycle", projection_distance=0.4,
                                                                  max_turn_rate=3.0)

@@ -12,9 +12,9 @@ import pytest
 
 from experiments.grid import NO_PATTERN, Point, apply_point, misalign, parse_axes
 from experiments.results import COLUMNS, KEY_COLUMNS, LOCK, ResultStore, RunKey, format_cell
-from experiments.spec_toml import dump_spec
 from formation.errors import UsageError
 from formation.plugins import load_spec, parse_spec
+from formation.spec_toml import dump_spec
 
 SPECS = Path(__file__).resolve().parent.parent / "specs"
 RECTANGLE = SPECS / "rectangle_2d.toml"

@@ -1,5 +1,5 @@
 """A garbage flood on a run's bus: a Zenoh client that puts malformed payloads, as fast as it
-can, on every key a run listens to (real sessions, no mocks; used by ``tests/test_load_flood.py``
+can, on every key a run listens to (real sessions, no mocks; the fault injector of ``tests/test_load_flood.py``
 and ``bench/flood.py``).
 
 Where it puts (``transport/keys.py``, ``docs/protocol.md``): every agent's truth feed (read by
