@@ -11,7 +11,10 @@ neighbour declares its subscriptions before its queryable, so it then hears this
 from __future__ import annotations
 
 import gc
+import itertools
+import os
 import signal
+import socket
 import sys
 import threading
 import time
@@ -21,7 +24,7 @@ from types import FrameType
 from typing import TYPE_CHECKING, Any
 
 from formation.model import FormationModel
-from protocol.agent import AgentCore, Answer, Ask, Exit, Output, Publish
+from protocol.agent import AgentCore, Answer, Ask, Exit, Identity, Output, Publish, QueryId
 from protocol.telemetry import TelemetryBuffer
 from transport.keys import KeySpace
 from transport.liveliness import declare_token, router_reachable, watch_tokens
@@ -59,7 +62,11 @@ class AgentProcess:
         telemetry = TelemetryBuffer(self.id, k, model.d, offset) if config.telemetry else None
         self.core = AgentCore(model, self.id, started=time.perf_counter(), wall_offset=offset,
                               run_id=config.keys.run_id, via_router=router_reachable(session),
-                              wait_coordinator_s=config.wait_coordinator_s, telemetry=telemetry)
+                              wait_coordinator_s=config.wait_coordinator_s, telemetry=telemetry,
+                              identity=Identity(os.getpid(), os.getppid(), socket.gethostname()))
+        #: the queries of this agent's history the core has not answered yet, by the number it knows them by
+        self.queries: dict[QueryId, zenoh.Query] = {}
+        self.query_ids = itertools.count()
         self.lock = threading.Lock()
         self.turns = Turns(self.core, self.lock, self._dispatch, lambda: router_reachable(session), HOUSEKEEPING_S)
         self.exit: Exit | None = None
@@ -77,7 +84,7 @@ class AgentProcess:
             if type(out) is Publish:
                 self.pubs[out.topic].put(out.payload)
             elif type(out) is Answer:
-                _answer(out, self.position_key)
+                _answer(self.queries.pop(out.query), out, self.position_key)
             elif type(out) is Ask:
                 self.queriers[out.slot].get(partial(self._recovered, out.slot), parameters=f"tick={out.tick}")
             elif type(out) is Exit and self.exit is None:
@@ -110,7 +117,9 @@ class AgentProcess:
 
     def _on_query(self, query: zenoh.Query) -> None:
         with self.lock:
-            self._dispatch(self.core.on_query(str(query.parameters), query))
+            qid = next(self.query_ids)
+            self.queries[qid] = query  # (the core holds the number; the answer hands it back)
+            self._dispatch(self.core.on_query(str(query.parameters), qid))
 
     def _on_coordinator(self, _key: str, alive: bool) -> None:
         if self.exit is not None:  # leaving (the session may be closing): nothing to decide
@@ -133,8 +142,9 @@ class AgentProcess:
                      "command": s.declare_publisher(keys.command(i), congestion_control=block),
                      "report": s.declare_publisher(keys.report(i), congestion_control=block),
                      "telemetry": s.declare_publisher(keys.telemetry(i), congestion_control=block)}
-        self.queriers = [s.declare_querier(keys.position(j), timeout=QUERY_TIMEOUT_S) for j in core.neighbour_ids]
-        for slot, j in enumerate(core.neighbour_ids):  # subscriptions before the queryable (see the docstring)
+        neighbour_ids = core.view().neighbour_ids
+        self.queriers = [s.declare_querier(keys.position(j), timeout=QUERY_TIMEOUT_S) for j in neighbour_ids]
+        for slot, j in enumerate(neighbour_ids):  # subscriptions before the queryable (see the docstring)
             s.declare_subscriber(keys.position(j), partial(self._on_position, slot))
         s.declare_subscriber(keys.truth(i), self._on_truth)
         s.declare_subscriber(keys.control, lambda sample: self._feed(core.on_control, sample.payload.to_bytes()))
@@ -153,7 +163,7 @@ class AgentProcess:
                 self._dispatch(core.close())
                 self.closed = True
             for signum, handler in previous.items():
-                signal.signal(signum, signal.SIG_IGN if core.ended == "end" else handler)
+                signal.signal(signum, signal.SIG_IGN if core.view().ended == "end" else handler)
         code, message = self.exit
         if message:
             print(f"formation: error: {message}", file=sys.stderr)
@@ -161,7 +171,7 @@ class AgentProcess:
 
     def _discover(self) -> None:
         """Ping every neighbour's queryable until it answers (a get right after a declaration can miss)."""
-        todo = set(self.core.neighbour_ids)
+        todo = set(self.core.view().neighbour_ids)
         while todo and self.exit is None:
             for j in sorted(todo):
                 for reply in self.session.get(f"{self.keys.position(j)}?ping", timeout=QUERY_TIMEOUT_S):
@@ -171,16 +181,15 @@ class AgentProcess:
                 self.turns.turn(lambda: self.exit is not None)
 
 
-def _answer(answer: Answer, key: zenoh.KeyExpr) -> None:
-    """Reply to (or refuse) a query and finalise it on the querier's side."""
+def _answer(query: zenoh.Query, answer: Answer, key: zenoh.KeyExpr) -> None:
+    """Reply to (or refuse) ``query`` as ``answer`` says and finalise it on the querier's side."""
     import zenoh
 
-    query = answer.query
     try:
         if answer.payload is None:
             query.reply_err(answer.reason.encode())
         else:
             query.reply(key, answer.payload)
-        query.drop()
+        query.drop()  # type: ignore[no-untyped-call]  # (zenoh-python's stub leaves it unannotated)
     except zenoh.ZError:
         pass  # the querier went away, or the session is closing

@@ -25,9 +25,7 @@ into the wall-clock stamps carried by messages (``time.time() - time.perf_counte
 from __future__ import annotations
 
 import math
-import os
-import socket
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Literal, NamedTuple
 
@@ -81,10 +79,15 @@ class Ask(NamedTuple):
     tick: int
 
 
-class Answer(NamedTuple):
-    """Answer the query ``query`` (the shell's handle): with ``payload``, or refuse it with ``reason``."""
+#: A query of this agent's history, as the core knows it: an opaque number the shell gave it (the
+#: shell keeps the live query object under it).
+QueryId = int
 
-    query: Any
+
+class Answer(NamedTuple):
+    """Answer the query ``query``: with ``payload``, or refuse it with ``reason``."""
+
+    query: QueryId
     payload: bytes | None
     reason: str = ""
 
@@ -97,6 +100,27 @@ class Exit(NamedTuple):
 
 
 Output = Publish | Ask | Answer | Exit
+
+
+class Identity(NamedTuple):
+    """The process an agent runs in, for its report (the shell's ``os.getpid()``, ...)."""
+
+    pid: int
+    ppid: int
+    host: str
+
+
+#: The identity of a core driven without a process of its own (tests, benchmarks).
+NO_PROCESS = Identity(0, 0, "")
+
+
+@dataclass(frozen=True)
+class AgentView:
+    """What the shell reads of the core: its neighbours (slot order) and how the run ended for it
+    (``ended``: the coordinator's ``end`` or ``abort``, None while it runs)."""
+
+    neighbour_ids: tuple[int, ...]
+    ended: str | None
 
 
 @dataclass
@@ -150,8 +174,12 @@ class LockstepRounds:
     for (:class:`Ask`), with doubling waits up to :data:`RECOVER_MAX_S`."""
 
     mode: Mode = "lockstep"
+    #: How many ticks a truth or a sample may be away from the newest truth.
+    ticks_away = 1
+    #: Ticks of history kept beyond ``delay.steps``.
+    margin = HISTORY_MARGIN
 
-    def __init__(self) -> None:
+    def __init__(self, dt: float) -> None:
         self.tick = -1
         self.need = 0
         self.waiting = False
@@ -194,6 +222,24 @@ class LockstepRounds:
     def deadline(self) -> float:
         return self.recover_at
 
+    def truth_again(self, core: AgentCore, k: int) -> None:
+        """The newest truth came again: the coordinator missed the command (or a neighbour the position)."""
+        if k == core.newest:
+            core.out.append(Publish("position", core.history[k]))
+            if k == core.last_command_tick and core.last_command is not None:
+                core.out.append(Publish("command", core.last_command))
+
+    def truth_latency(self, core: AgentCore, sent: float, now: float) -> None:
+        """A new truth, sent at wall time ``sent``, arrived at ``now`` (lockstep does not time it)."""
+
+    def nearest(self, history: dict[int, bytes], tick: int) -> bytes | None:
+        """The answer to a query of ``tick`` missing from the history: none (it is kept until it comes)."""
+        return None
+
+    def report(self, stats: AgentStats) -> dict[str, Any]:
+        """The strategy's part of the end-of-run report."""
+        return {}
+
 
 class RealtimeRounds:
     """Real time: tick ``k`` is sampled when every live neighbour's sample of ``max(k - tau, 0)``
@@ -208,6 +254,8 @@ class RealtimeRounds:
     """
 
     mode: Mode = "realtime"
+    ticks_away = REALTIME_WINDOW
+    margin = REALTIME_MARGIN
 
     def __init__(self, dt: float) -> None:
         self.window = SAMPLE_WITHIN * dt
@@ -267,6 +315,31 @@ class RealtimeRounds:
         stats.sample_wait_ms.push(1e3 * (now - self.opened_at))
         core.act(self.tick, taken, arrived, now)
 
+    def truth_again(self, core: AgentCore, k: int) -> None:
+        """An older truth came late: nothing to do (the newest one is being worked on)."""
+
+    def truth_latency(self, core: AgentCore, sent: float, now: float) -> None:
+        core.truth_latency_ms = 1e3 * (now + core.wall_offset - sent)
+        core.stats.truth_latency_ms.push(core.truth_latency_ms)
+
+    def nearest(self, history: dict[int, bytes], tick: int) -> bytes | None:
+        """The newest sample up to ``tick`` (else the oldest there is): a late reading, held."""
+        if not history:
+            return None
+        below = [t for t in history if t <= tick]
+        return history[max(below) if below else min(history)]
+
+    def report(self, stats: AgentStats) -> dict[str, Any]:
+        out: dict[str, Any] = {}
+        for name in ("truth_latency_ms", "reading_age_ms", "sample_wait_ms"):
+            out |= getattr(stats, name).report(name)
+        return out
+
+
+Rounds = LockstepRounds | RealtimeRounds
+#: The strategy of each mode, made with the control period ``dt`` (s).
+ROUNDS: dict[Mode, Callable[[float], Rounds]] = {"lockstep": LockstepRounds, "realtime": RealtimeRounds}
+
 
 class AgentCore:
     """One agent's protocol logic. Feed it with the ``on_*`` methods; each returns the outputs.
@@ -275,13 +348,14 @@ class AgentCore:
     messages); ``via_router`` says whether the
     process is a router's client (router outages are then told from lost processes, see
     :mod:`protocol.outage`); ``wait_coordinator_s`` bounds the wait for a coordinator (s);
-    ``started`` is the monotonic time the process started. Neighbour *slots* are the
-    neighbours in ascending id order (:attr:`neighbour_ids`).
+    ``started`` is the monotonic time the process started; ``identity`` the process, for the
+    report. Neighbour *slots* are the neighbours in ascending id order (:attr:`neighbour_ids`).
+    The mode's behaviour is its strategy's (:data:`ROUNDS`), chosen by the first truth.
     """
 
     def __init__(self, model: FormationModel, agent_id: int, *, started: float, wall_offset: float,
                  run_id: str = "default", via_router: bool = True, wait_coordinator_s: float = 60.0,
-                 telemetry: TelemetryBuffer | None = None) -> None:
+                 telemetry: TelemetryBuffer | None = None, identity: Identity = NO_PROCESS) -> None:
         spec = model.spec
         self.id = agent_id
         self.run_id = run_id
@@ -309,7 +383,8 @@ class AgentCore:
         self.watch = OutageWatch(via_router)
         self.telemetry = telemetry
         self.stats = AgentStats()
-        self.rounds: LockstepRounds | RealtimeRounds | None = None  # the first truth decides
+        self.identity = identity
+        self.rounds: Rounds | None = None  # the first truth decides
         self.window = 1  # how many ticks a truth or a sample may be away from the newest truth
         self.keep = self.tau + HISTORY_MARGIN
         self.inboxes = [_Inbox(self.keep) for _ in range(self.k)]
@@ -319,7 +394,7 @@ class AgentCore:
         self.newest = -1
         self.own: tuple[float, ...] = (0.0,) * self.d
         self.history: dict[int, bytes] = {}  # tick -> the position payload published for it
-        self.pending: dict[int, list[Any]] = {}  # lockstep: tick -> queries waiting for it
+        self.pending: dict[int, list[QueryId]] = {}  # lockstep: tick -> queries waiting for it
         self.n_pending = 0
         self.last_command: bytes | None = None
         self.last_command_tick = -1
@@ -333,6 +408,10 @@ class AgentCore:
     @property
     def mode(self) -> Mode | None:
         return None if self.rounds is None else self.rounds.mode
+
+    def view(self) -> AgentView:
+        """What the shell may read of the core."""
+        return AgentView(self.neighbour_ids, self.ended)
 
     def _take(self) -> list[Output]:
         out, self.out = self.out, []
@@ -350,25 +429,19 @@ class AgentCore:
         k = msg.tick
         rounds = self.rounds
         if rounds is None:  # the first truth decides the mode
-            rounds = self.rounds = RealtimeRounds(self.dt) if msg.mode == "realtime" else LockstepRounds()
-            self.window = REALTIME_WINDOW if msg.mode == "realtime" else 1
-            if msg.mode == "realtime":
-                self.keep = self.tau + REALTIME_MARGIN
-                for box in self.inboxes:
-                    box.keep = self.keep
+            rounds = self.rounds = ROUNDS[msg.mode](self.dt)
+            self.window = rounds.ticks_away
+            self.keep = self.tau + rounds.margin
+            for box in self.inboxes:
+                box.keep = self.keep
         window = self.window
         if k > self.ticks or not self.newest - window <= k <= self.newest + window:
             self.stats.rejected += 1
             return []
-        if k <= self.newest:  # lockstep: the coordinator re-sent, it missed our command (or a neighbour our position)
-            if rounds.mode == "lockstep" and k == self.newest:
-                self.out.append(Publish("position", self.history[k]))
-                if k == self.last_command_tick and self.last_command is not None:
-                    self.out.append(Publish("command", self.last_command))
+        if k <= self.newest:
+            rounds.truth_again(self, k)
             return self._take()
-        if rounds.mode == "realtime":
-            self.truth_latency_ms = 1e3 * (now + self.wall_offset - msg.sent)
-            self.stats.truth_latency_ms.push(self.truth_latency_ms)
+        rounds.truth_latency(self, msg.sent, now)
         if msg.lost:
             self._mark_lost(msg.lost)
         self.newest, self.own = k, msg.position
@@ -446,7 +519,7 @@ class AgentCore:
 
     # ------------------------------------------------------------------ queries of this agent's history
 
-    def on_query(self, parameters: str, query: Any) -> list[Output]:
+    def on_query(self, parameters: str, query: QueryId) -> list[Output]:
         """A query of this agent's history: ``"ping"`` (discovery) or ``"tick=K"``.
 
         Answered from the history, refused (with a reason), or in lockstep kept until tick ``K``'s
@@ -460,9 +533,8 @@ class AgentCore:
             self.stats.rejected += 1
             return [Answer(query, None, "bad tick")]
         data = self.history.get(tick)
-        if data is None and self.mode == "realtime" and self.history:
-            below = [t for t in self.history if t <= tick]
-            data = self.history[max(below) if below else min(self.history)]
+        if data is None and self.rounds is not None:
+            data = self.rounds.nearest(self.history, tick)
         if data is not None:
             return [Answer(query, data)]
         if self.history and tick < min(self.history):
@@ -568,11 +640,11 @@ class AgentCore:
             "rounds": s.rounds, "retries": s.retries, "recovered": s.recovered,
             "refused_queries": s.refused_queries, "stale": s.stale, "overruns": s.skipped, "readings": s.readings,
         }
-        if self.mode == "realtime":
-            for name in ("truth_latency_ms", "reading_age_ms", "sample_wait_ms"):
-                stats |= getattr(s, name).report(name)
+        if self.rounds is not None:
+            stats |= self.rounds.report(s)
         if self.telemetry is not None:
             stats["telemetry_batches"] = self.telemetry.batches
-        report = codec.Report(agent=self.id, pid=os.getpid(), ppid=os.getppid(), host=socket.gethostname(),
+        who = self.identity
+        report = codec.Report(agent=self.id, pid=who.pid, ppid=who.ppid, host=who.host,
                               rejected=s.rejected, lost_readings=self.sensor.lost_total, stats=stats)
         return codec.encode(report)

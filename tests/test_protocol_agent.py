@@ -173,7 +173,7 @@ def test_samples_from_the_future_and_garbage_are_rejected_and_counted() -> None:
 def test_queries_of_the_history() -> None:
     model = rectangle()
     core = core_of(model)
-    q: list[object] = [object() for _ in range(4)]
+    q = [0, 1, 2, 3]  # (the shell's numbers for its live queries)
     assert core.on_query("ping", q[0]) == [Answer(q[0], b"")]
     feed_tick(core, model, model.positions0, 0, 0.0)
     (answer,) = core.on_query("tick=0", q[1])
@@ -186,8 +186,8 @@ def test_queries_of_the_history() -> None:
     assert answered[0].payload == published(outs, "position")[0]
     assert core.on_query("tick=x", q[3]) == [Answer(q[3], None, "bad tick")]
     assert core.on_query("tick=9", q[3]) == [Answer(q[3], None, "tick not available")]
-    for _ in range(MAX_PENDING_QUERIES):
-        core.on_query("tick=2", object())
+    for n in range(MAX_PENDING_QUERIES):
+        core.on_query("tick=2", 100 + n)
     assert core.on_query("tick=2", q[3]) == [Answer(q[3], None, "busy")]
     assert len(core.close()) == MAX_PENDING_QUERIES  # all refused when the agent stops
 
