@@ -1,4 +1,4 @@
-"""Formation spec files: frozen, typed records parsed and validated once at the boundary.
+"""Formation spec files: frozen, typed records (pure data) and their structural parse from TOML.
 
 A spec is pure data: this module knows no plug-in. It reads a TOML file (the standard library's
 :mod:`tomllib`; :func:`read_document`) and checks the structure, types and ranges of every
