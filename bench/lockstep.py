@@ -46,11 +46,11 @@ import statistics
 import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
 from typing import Any
 
 from formations import strip_spec
+from record import cpu_model, spread, write
 
 from coordinator.steal import cpu_time, stolen_since
 from formation.model import compile_model
@@ -113,24 +113,6 @@ def pattern(n: int, ticks: int, design: str, graph: Path) -> dict[str, Any]:
         raise RuntimeError(f"zenoh_pattern failed ({done.returncode}): {done.stderr.strip()[-500:]}")
     data: dict[str, Any] = json.loads(lines[-1])
     return data
-
-
-def cpu_model() -> str:
-    """The CPU's model name (``/proc/cpuinfo``), for the machine line of a benchmark."""
-    try:
-        lines = Path("/proc/cpuinfo").read_text().splitlines()
-    except OSError:
-        lines = []
-    for line in lines:
-        if line.startswith("model name"):
-            return line.split(":", 1)[1].strip()
-    return platform.processor() or "unknown CPU"
-
-
-def machine_record() -> dict[str, Any]:
-    """The machine a benchmark ran on, for its ``--json`` file."""
-    return {"cpu": cpu_model(), "cores": os.cpu_count(), "python": platform.python_version(),
-            "time": time.strftime("%Y-%m-%d %H:%M")}
 
 
 def int_list(parser: argparse.ArgumentParser, flag: str, text: str, low: int) -> list[int]:
@@ -232,9 +214,27 @@ def main() -> int:
             print(f"{'':>6} advanced / plain push: best {b['best']['advanced'] / b['best']['push']:.2f}, "
                   f"median run {statistics.median(ratios):.2f}")
     if args.json:
-        Path(args.json).write_text(json.dumps({"machine": machine_record(),
-                                               "results": {str(k): v for k, v in results.items()}}, indent=2))
+        write(args.json, "lockstep", {str(k): v for k, v in results.items()})
     return 0
+
+
+def markdown(doc: dict[str, Any]) -> str:
+    """The lockstep section of docs/performance.md: per formation size, the distribution over the
+    interleaved runs of the emulator's and the push pattern's ticks/s and of their ratio."""
+    rows = ["## Lockstep throughput", "",
+            "`formation run` in lockstep (a router, the coordinator and one process per agent) against the bare push "
+            "pattern of `bench/zenoh_pattern.py` on the same graph, interleaved; ticks/s of the tick loop, "
+            "min / median / max over the runs.", "",
+            "| agents | ticks | emulator ticks/s | push pattern ticks/s | emulator / push, per run | agent-ticks/s "
+            "(median) | start-up s |",
+            "|---|---|---|---|---|---|---|"]
+    for n, b in doc["results"].items():
+        runs = b["runs"]
+        emu = [r["emulator"] for r in runs]
+        rows.append(f"| {n} | {b['ticks']} | {spread(emu, '{:.1f}')} | {spread([r['push'] for r in runs], '{:.1f}')} | "
+                    f"{spread([r['emulator'] / r['push'] for r in runs], '{:.2f}')} | "
+                    f"{int(n) * statistics.median(emu):.0f} | {spread([r['startup_s'] for r in runs], '{:.2f}')} |")
+    return "\n".join(rows)
 
 
 if __name__ == "__main__":

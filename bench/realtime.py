@@ -46,15 +46,14 @@ sys.path.insert(0, str(ROOT / "bench"))
 sys.path.insert(0, str(ROOT))
 
 from lockstep import (  # noqa: E402
-    cpu_model,
     graph_file,
     int_list,
-    machine_record,
     positive,
     spec_for,
     stolen,
     stolen_range,
 )
+from record import cpu_model, machine  # noqa: E402
 
 from coordinator.steal import cpu_time, stolen_since  # noqa: E402
 from formation.analysis import analyse  # noqa: E402
@@ -307,7 +306,7 @@ def main() -> int:
               f"{med['runqueue_wait_ms_per_tick']:.2f}; runnable {mean:.1f} / {peak}; this watcher "
               f"{med['watch_cpu_ms_per_tick']:.2f}; stolen {stolen(med['steal'])}")
     if args.json:
-        Path(args.json).write_text(json.dumps({"machine": machine_record(), "results": results}, indent=2))
+        Path(args.json).write_text(json.dumps({"machine": machine(), "results": results}, indent=2))
     return 0
 
 

@@ -65,10 +65,10 @@ def install_info() -> dict[str, Any]:
 
     location = Path(formation.__file__).resolve().parent.parent
     try:
-        direct = distribution("formation-emulator").read_text("direct_url.json") or ""
-    except PackageNotFoundError:
-        direct = ""
-    editable = '"editable": true' in direct
+        direct = json.loads(distribution("formation-emulator").read_text("direct_url.json") or "{}")
+    except (PackageNotFoundError, ValueError):
+        direct = {}
+    editable = bool(direct.get("dir_info", {}).get("editable", False))  # (PEP 610: pip and uv write it alike)
     libraries: dict[str, str | None] = {}
     for name in ("numpy", "scipy", "eclipse-zenoh", "rerun-sdk", "msgpack", "msgspec", "dask", "distributed"):
         try:
