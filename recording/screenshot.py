@@ -14,6 +14,7 @@ import argparse
 import shutil
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -56,11 +57,14 @@ def decode_png(data: bytes) -> NDArray[np.uint8]:
 
 
 def capture(url: str, out: Path, *, timeout_s: float = 120.0, settle_s: float = 4.0,
-            viewport: tuple[int, int] = VIEWPORT) -> NDArray[np.uint8]:
+            viewport: tuple[int, int] = VIEWPORT,
+            ready: Callable[[NDArray[np.uint8]], bool] | None = None) -> NDArray[np.uint8]:
     """Open ``url``, wait until the viewer has drawn and stopped changing, save ``out`` (PNG), return its pixels.
 
     "Stopped changing": two screenshots ``settle_s`` apart are identical below the top bar (the
-    recording is fully loaded and drawn). After ``timeout_s`` the last screenshot is kept anyway.
+    recording is fully loaded and drawn), and ``ready(pixels)`` holds when given (what the caller
+    waits to see: a loaded but not yet drawn view is stable too). After ``timeout_s`` the last
+    screenshot is kept anyway.
     """
     from playwright.sync_api import sync_playwright
 
@@ -76,7 +80,8 @@ def capture(url: str, out: Path, *, timeout_s: float = 120.0, settle_s: float = 
                 page.wait_for_timeout(settle_s * 1000)
                 data = page.screenshot()
                 pixels = decode_png(data)
-                if previous is not None and np.array_equal(previous[TOP_BAR:], pixels[TOP_BAR:]):
+                if previous is not None and np.array_equal(previous[TOP_BAR:], pixels[TOP_BAR:]) and (
+                        ready is None or ready(pixels)):
                     break
                 if time.monotonic() > deadline:
                     break

@@ -14,7 +14,9 @@ import subprocess
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
+from numpy.typing import NDArray
 
 from formation.cli import main
 from recording import entities as ent
@@ -24,6 +26,15 @@ from transport.processes import free_ports
 
 REASON = browser_available()
 pytestmark = [pytest.mark.slow, pytest.mark.skipif(REASON is not None, reason=f"no browser: {REASON}")]
+
+
+def spatial_view(img: NDArray[np.uint8]) -> NDArray[np.uint8]:
+    """The spatial view of the default blueprint: the left 58 % below the top bar."""
+    return img[60:, : int(0.58 * img.shape[1])]
+
+
+def every_agent_drawn(img: NDArray[np.uint8]) -> bool:
+    return all(colour_pixels(spatial_view(img), ent.agent_colour(k)) > 30 for k in range(4))
 
 
 def test_default_blueprint_in_headless_chromium(tmp_path: Path) -> None:
@@ -38,7 +49,9 @@ def test_default_blueprint_in_headless_chromium(tmp_path: Path) -> None:
         kids = children_of(proc.pid)
         # a software-rendered screenshot itself takes about 4 s here, so two identical ones are already
         # seconds apart: a 1 s settle is enough (the test took 43 s with 3 s, 36 s with 1 s)
-        img = capture(url, tmp_path / "viewer.png", timeout_s=90.0, settle_s=1.0)
+        # (stable is not enough on a loaded machine: a loaded but not yet drawn view is stable too,
+        # so the capture also waits for the agents, up to its generous timeout)
+        img = capture(url, tmp_path / "viewer.png", timeout_s=90.0, settle_s=1.0, ready=every_agent_drawn)
     finally:
         proc.send_signal(signal.SIGINT)
         proc.communicate(timeout=20)
@@ -51,7 +64,7 @@ def test_default_blueprint_in_headless_chromium(tmp_path: Path) -> None:
     h, w, _ = img.shape
     assert (w, h) == (1600, 1000)
     assert distinct_colours(img) > 500, "a blank or loading screen"
-    space = img[60:, : int(0.58 * w)]
+    space = spatial_view(img)
     for k in range(4):
         assert colour_pixels(space, ent.agent_colour(k)) > 30, f"agent {k + 1} not drawn in the spatial view"
     assert colour_pixels(space, ent.ORIENTATION_COLOUR) > 30, "orientation edge not drawn"
