@@ -238,6 +238,15 @@ def test_dockerfile_install_step_in_a_clean_venv(tmp_path: Path) -> None:
     assert subcommands(image_help.stdout) == subcommands(dev_help.stdout)
     assert {"check", "simulate", "compose"} <= set(subcommands(image_help.stdout))
 
+    # the same code in both, and `formation info` says where each one imports it from
+    image_info = json.loads(subprocess.run([exe, "info", "--json"], cwd=workdir, env=env, capture_output=True,
+                                           text=True, timeout=60, check=True).stdout)
+    dev_info = json.loads(subprocess.run([str(DEV_FORMATION), "info", "--json"], cwd=ROOT, capture_output=True,
+                                         text=True, timeout=60, check=True).stdout)
+    assert (image_info["install"], dev_info["install"]) == ("installed package", "editable checkout")
+    assert image_info["code"] == dev_info["code"] == "pure Python"
+    assert Path(image_info["location"]).is_relative_to(env_dir)
+
     analytics = subprocess.run([str(env_dir / "bin" / "rerun"), "analytics", "config"], env=env,
                                capture_output=True, text=True, timeout=60)
     assert analytics.returncode == 0, analytics.stderr
