@@ -2,7 +2,7 @@
 what the adapters add reaches it only through entry points (``formation/extensions.py``).
 
 * statically: no module of ``formation/`` imports an adapter package (``transport``, ``agents``,
-  ``coordinator``, ``recording``, ``experiments``, ``deploy``), at any depth of the module;
+  ``coordinator``, ``recording``, ``experiments``, ``deploy``, ``ros2``), at any depth of the module;
 * at run time: ``formation check`` and ``formation simulate --no-record`` through the CLI load
   neither zenoh nor rerun;
 * the adapters' subcommands are there (``formation --help``) in their declared order;
@@ -26,7 +26,7 @@ import pytest
 
 from tests.conftest import ROOT, SPECS
 
-ADAPTERS = ("transport", "agents", "coordinator", "recording", "experiments", "deploy")
+ADAPTERS = ("transport", "agents", "coordinator", "recording", "experiments", "deploy", "ros2")
 RECT = SPECS / "rectangle_2d.toml"
 
 
@@ -91,7 +91,8 @@ def test_adapter_subcommands_are_registered_in_order() -> None:
 
     sub = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction))
     assert list(sub.choices) == ["check", "simulate", "laws", "check-law", "dynamics", "run", "router", "coordinator",
-                                 "agent", "recorder", "view", "plot", "sweep", "compose", "secrets", "info", "native"]
+                                 "agent", "recorder", "view", "plot", "sweep", "compose", "secrets", "bag", "ros2",
+                                 "info", "native"]
 
 
 WITHOUT_RERUN = (
