@@ -52,6 +52,11 @@ def register(sub: Any) -> None:
                         "each agent may publish only its own keys and query only its neighbours, only the "
                         "coordinator publishes the truth feed and receives commands (see docs/failure-modes.md)")
     add_router_tls_flags(p, "with --secure: ")
+    p.add_argument("--ros2", action="store_true",
+                   help="also start `formation ros2`, the live bridge that publishes the run to ROS 2 over rmw_zenoh "
+                        "(needs the recording: its world truth; docs/ros2.md)")
+    p.add_argument("--ros2-domain", type=int, default=None, metavar="N",
+                   help="with --ros2: the ROS domain id 0-232 (default: $ROS_DOMAIN_ID, else 0)")
     p.set_defaults(handler=cmd_run)
 
     p = sub.add_parser("router", help="run a Zenoh router (plain Python) until SIGINT/SIGTERM",
@@ -149,6 +154,31 @@ def _run_tls(args: argparse.Namespace) -> Any:
     return tls_from_flags(args.tls_ca, args.tls_certificate, args.tls_key)
 
 
+def _ros2_domain(args: argparse.Namespace, record: bool) -> int | None:
+    """The ROS domain of ``--ros2`` (None without it); UsageError when it cannot work."""
+    import os
+
+    if not args.ros2:
+        if args.ros2_domain is not None:
+            raise UsageError("--ros2-domain: only with --ros2")
+        return None
+    if not record:
+        raise UsageError("--ros2: the bridge publishes the world truth sent to the recorder; drop --no-record")
+    if args.secure:
+        raise UsageError("--ros2: not with --secure (the run's access-control policy has no user for the bridge)")
+    value = args.ros2_domain
+    flag = "--ros2-domain"
+    if value is None:
+        env = os.environ.get("ROS_DOMAIN_ID", "").strip() or "0"
+        flag = "ROS_DOMAIN_ID"
+        if not env.lstrip("-").isdigit():
+            raise UsageError(f"ROS_DOMAIN_ID: expected a ROS domain id from 0 to 232, got {env!r}")
+        value = int(env)
+    if not 0 <= value <= 232:
+        raise UsageError(f"{flag}: expected a ROS domain id from 0 to 232, got {value}")
+    return int(value)
+
+
 def cmd_run(args: argparse.Namespace) -> int:
     from coordinator.launcher import Launcher, check_port, new_run_id, spawn_live_viewer
     from formation.analysis import load_checked_spec
@@ -164,6 +194,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     check_lease(args.lease_ms)
     _positive(args.wait_agents, "--wait-agents")
     tls = _run_tls(args)
+    ros2_domain = _ros2_domain(args, not args.no_record)
     require_recording(args)  # (the run's recorder needs Rerun)
     spec, _analysis = load_checked_spec(args.spec)  # every spec error before any process starts
     if args.port is not None and not args.connect and listening("127.0.0.1", args.port):
@@ -184,7 +215,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         connect=args.connect, port=args.port, record=record, recording_id=str(uuid.uuid4()) if record else None,
         quiet=args.quiet, wait_agents_s=args.wait_agents, lease_ms=args.lease_ms, agent_ids=spec.ids,
         live_url=live_url, secure=args.secure, tls=tls,
-        neighbours=run_neighbours(_analysis.model) if args.secure else {},
+        neighbours=run_neighbours(_analysis.model) if args.secure else {}, ros2_domain=ros2_domain,
     )
     code = launcher.run()
     if record:

@@ -98,6 +98,7 @@ class Launcher:
     failed: bool = False
     last_signal: int = signal.SIGINT
     secure: bool = False
+    ros2_domain: int | None = None  # start `formation ros2` (the ROS 2 bridge) on this domain
     neighbours: dict[int, tuple[int, ...]] = field(default_factory=dict)
     tls: Any = None  # transport.security.TlsFiles with --secure and TLS
     secrets: Any = None  # transport.security.RunSecurity of a --secure run
@@ -160,6 +161,8 @@ class Launcher:
                 self._write_secrets()
             endpoint = self.connect if self.connect else self._start_router()
             common = self._piece_args(endpoint)
+            if self.ros2_domain is not None:  # (first: it should be listening by tick 0)
+                self._start("ros2", ["ros2", self.spec_path, *common, "--domain", str(self.ros2_domain)])
             if self.record:
                 live = ["--viewer", self.live_url] if self.live_url else []
                 rid = ["--recording-id", self.recording_id] if self.recording_id else []
@@ -217,7 +220,7 @@ class Launcher:
         return code if code is not None and code >= 0 else 128 - (code or 0)
 
     def _cleanup(self) -> None:
-        agents = [c for c in self.children if c.role.startswith("agent") or c.role == "recorder"]
+        agents = [c for c in self.children if c.role.startswith("agent") or c.role in ("recorder", "ros2")]
         coordinator = [c for c in self.children if c.role == "coordinator"]
         routers = [c for c in self.children if c.role == "router"]
         if self.failed:  # something broke: no orderly shutdown, SIGTERM everyone now

@@ -74,7 +74,11 @@ class Publication:
                                           channel.topic, channel.msgtype, digest, rmw.QoS(depth=channel.depth))
         self.gid = rmw.gid_of(self.token_key)
         self.sequence = 0
-        self.publisher = session.declare_publisher(self.key)
+        import zenoh
+
+        # BLOCK, not rmw_zenoh's DROP for keep-last: every subscriber gets every tick, and a slow
+        # one holds back only the bridge (off the run's path), whose inbox is bounded.
+        self.publisher = session.declare_publisher(self.key, congestion_control=zenoh.CongestionControl.BLOCK)
         self.token = declare_token(session, self.token_key)
 
     def put(self, payload: bytes) -> None:
@@ -124,9 +128,9 @@ class BridgeProcess:
         s, k = self.session, self.keys
         previous = {signum: signal.signal(signum, self._on_signal) for signum in (signal.SIGINT, signal.SIGTERM)}
         try:
-            self.declare()
             s.declare_subscriber(k.world, lambda sample: self._queue("world", sample.payload.to_bytes()))
             watch_tokens(s, k.alive_coordinator, lambda _key, alive: self._queue("coordinator", alive))
+            self.declare()  # (last: once the ROS graph sees the bridge, it listens to the run)
             code, message = self._work()
         finally:
             for signum, handler in previous.items():
