@@ -40,6 +40,11 @@ def register(sub: Any) -> None:
     p.add_argument("--tls-dir", metavar="DIR", default=None,
                    help="with --secure: TLS links; DIR holds ca.pem, router.pem (valid for the host name "
                         "\"router\") and router-key.pem, mounted into the secrets service only")
+    p.add_argument("--ros2", action="store_true",
+                   help="add a `ros2` service: `formation ros2`, the live bridge that publishes the run to ROS 2 over "
+                        "rmw_zenoh on the stack's router (see docs/ros2.md)")
+    p.add_argument("--ros2-domain", type=int, default=0, metavar="N",
+                   help="with --ros2: the ROS domain id 0-232 (default 0)")
     p.set_defaults(handler=cmd_compose)
 
     p = sub.add_parser(
@@ -80,6 +85,10 @@ def _command_line(args: argparse.Namespace) -> str:
         words.append("--secure")
     if args.tls_dir is not None:
         words += ["--tls-dir", args.tls_dir]
+    if args.ros2:
+        words.append("--ros2")
+    if args.ros2_domain != 0:
+        words += ["--ros2-domain", str(args.ros2_domain)]
     return shlex.join(words)
 
 
@@ -113,6 +122,12 @@ def cmd_compose(args: argparse.Namespace) -> int:
     if not context.is_dir():
         raise UsageError(f"--build-context: {args.build_context} is not a directory")
     tls_dir = _tls_dir(args)
+    if args.ros2_domain != 0 and not args.ros2:
+        raise UsageError("--ros2-domain: only with --ros2")
+    if args.ros2 and args.secure:
+        raise UsageError("--ros2: not with --secure (the access-control policy has no user for the bridge)")
+    if not 0 <= args.ros2_domain <= 232:
+        raise UsageError(f"--ros2-domain: expected a ROS domain id from 0 to 232, got {args.ros2_domain}")
     spec, _ = load_checked_spec(args.spec)
     out = Path(args.out) if args.out is not None else None
     if out is not None and out.is_dir():
@@ -131,6 +146,7 @@ def cmd_compose(args: argparse.Namespace) -> int:
         secure=args.secure,
         tls_dir=relative_to(tls_dir, base) if tls_dir is not None else None,
         file_name=_file_name(out, args.secure),
+        ros2_domain=args.ros2_domain if args.ros2 else None,
     )
     text = compose_text(spec, options)
     if out is None:

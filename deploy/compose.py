@@ -21,6 +21,8 @@ Layout of the generated stack (container paths):
   (``docker compose up --abort-on-container-exit --exit-code-from coordinator``).
 - ``agent-<id>``: ``formation agent /specs/<spec file> --id <id> ...``, one container per agent
   (it writes nothing: its own view travels to the recorder as telemetry).
+- ``ros2`` (with ``--ros2``): ``formation ros2 /specs/<spec file> --domain N ...``, the live bridge
+  that publishes the run to ROS 2 the way rmw_zenoh does (docs/ros2.md).
 - ``viewer`` (profile ``viewer``, not started by default): a Rerun web viewer and gRPC proxy.
 
 The secure profile (``formation compose --secure``) adds a one-shot ``secrets`` service that runs
@@ -69,6 +71,8 @@ ROUTER_SERVICE = "router"
 COORDINATOR_SERVICE = "coordinator"
 #: Service name of the recorder.
 RECORDER_SERVICE = "recorder"
+#: Service name of the live ROS 2 bridge (``formation compose --ros2``).
+ROS2_SERVICE = "ros2"
 #: TCP port the router listens on inside its container (Zenoh's default).
 ROUTER_PORT = 7447
 #: Container directory the host's ``./runs`` is mounted on.
@@ -134,6 +138,7 @@ class ComposeOptions:
     then be started first). ``secure``: the secure profile; ``tls_dir`` (with
     it) the directory of the PEM files as seen from the compose file's directory. ``file_name``:
     the compose file's name in the usage lines of the header (None: Compose's default file).
+    ``ros2_domain``: add the ``ros2`` service (the live ROS 2 bridge) on that ROS domain (None: none).
     """
 
     spec_path: str
@@ -146,6 +151,7 @@ class ComposeOptions:
     secure: bool = False
     tls_dir: str | None = None
     file_name: str | None = None
+    ros2_domain: int | None = None
 
 
 def relative_to(path: Path, base: Path) -> str:
@@ -254,6 +260,12 @@ def agent_command(spec_file: str, run_id: str, agent_id: int, security: StackSec
             "--connect", _router_endpoint(security), "--run-id", run_id,
             "--wait-coordinator", str(WAIT_AGENTS_S)]
     return args + (security.login_args(agent_user(agent_id)) if security else [])
+
+
+def ros2_command(spec_file: str, run_id: str, domain: int) -> list[str]:
+    """Arguments of the ``ros2`` service: the live bridge to ROS 2 (``formation ros2``) on ROS domain ``domain``."""
+    return ["ros2", spec_file, "--connect", _router_endpoint(None), "--run-id", run_id, "--domain", str(domain),
+            "--wait-coordinator", str(WAIT_AGENTS_S)]
 
 
 def viewer_command() -> list[str]:
@@ -399,6 +411,14 @@ def compose_text(spec: FormationSpec, options: ComposeOptions) -> str:
     for agent_id in spec.ids:
         service(agent_service(agent_id), agent_command(spec_file, run_id, agent_id, security),
                 depends=[*first, ROUTER_SERVICE], volumes=[spec_volume, *own(agent_user(agent_id))])
+    if options.ros2_domain is not None:
+        service(ROS2_SERVICE, ros2_command(spec_file, run_id, options.ros2_domain), depends=[ROUTER_SERVICE],
+                volumes=[spec_volume], comment=[
+                    f"  # The live ROS 2 bridge (--ros2): the run's topics as rmw_zenoh publishes them, ROS domain "
+                    f"{options.ros2_domain}.",
+                    "  # A ROS 2 host sees them once its rmw_zenoh reaches this router (publish the router's port;",
+                    "  # docs/ros2.md).",
+                ])
 
     lines += [
         f"  # Live Rerun viewer, only with `--profile {VIEWER_SERVICE}`: a web viewer and the gRPC proxy the",
