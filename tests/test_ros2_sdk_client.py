@@ -76,6 +76,7 @@ def test_zenoh_ros2_sdk_receives_the_poses_offline(tmp_path: Path) -> None:
                                                   "ZENOH_CONFIG_OVERRIDE": 'mode="client"'})
         try:
             assert client.stdout is not None
+            assert client.stderr is not None
             first = client.stdout.readline()
             assert first.startswith("subscribed 3/formation/agent_1/pose/"), (first, client.stderr.read())
             with listener.changed:  # the SDK's node and subscription tokens, and the bridge's node + 12 publishers
@@ -85,7 +86,7 @@ def test_zenoh_ros2_sdk_receives_the_poses_offline(tmp_path: Path) -> None:
                                            "sdk-t", "--quiet"), capture_output=True, text=True, timeout=300)
             assert run.returncode == 0, run.stderr
             received = json.loads(client.stdout.readline())
-            assert client.wait(WAIT_S) == 0, client.stderr.read() if client.stderr else ""
+            assert client.wait(WAIT_S) == 0, client.stderr.read()
             assert bridge.wait(WAIT_S) == 0
         finally:
             stop(client)
