@@ -22,6 +22,8 @@ CASES = [
     ("realtime.py", ["--hogs", "0,-2"], "--hogs: expected comma-separated integers >= 0, got '0,-2'"),
     ("realtime.py", ["--agents", ""], "--agents: expected comma-separated integers >= 3, got ''"),
     ("tick_work.py", ["--agents", "2"], "--agents"),
+    ("ros2_bridge.py", ["--ticks", "0"], "--ticks: expected an integer >= 1, got 0"),
+    ("ros2_bridge.py", ["--reps", "-1"], "--reps: expected an integer >= 1, got -1"),
 ]
 
 

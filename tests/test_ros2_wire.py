@@ -125,3 +125,14 @@ def test_cdr_payloads_start_with_the_little_endian_encapsulation_header() -> Non
     data = serialize(msg, "std_msgs/msg/String")
     assert data[:4] == rmw.CDR_HEADER == b"\x00\x01\x00\x00"
     assert data[4:8] == (6).to_bytes(4, "little")  # the string's length, NUL included
+
+
+def test_the_bridges_types_hash_the_same_in_jazzy_and_kilted() -> None:
+    """A Kilted host (rmw_zenoh Tier 1) matches the keys the bridge builds from the Jazzy typestore."""
+    from rosbags.typesys import Stores, get_typestore
+
+    from ros2.messages import CLOCK, ERRORS, MARKERS, POSE, TF, TWIST, type_hash
+
+    kilted = get_typestore(Stores.ROS2_KILTED)
+    for msgtype in (POSE, TWIST, TF, MARKERS, ERRORS, CLOCK):
+        assert type_hash(msgtype) == kilted.hash_rihs01(msgtype), msgtype

@@ -14,7 +14,7 @@ key expression                          kind                    who writes / who
 ``formation/<run>/agent/<i>/telemetry`` put, batched            agent ``i`` -> the recorder
 ``formation/<run>/control``             put                     coordinator -> every agent
 ``formation/<run>/events``              put                     coordinator -> the recorder (the run's log)
-``formation/<run>/world``               put, batched            coordinator -> the recorder (world truth)
+``formation/<run>/world``               put, batched            coordinator -> the recorder, formation ros2
 ``formation/<run>/recorder/flush``      queryable               the recorder answers the coordinator at the end
 ``formation/<run>/alive/coordinator``   liveliness token        coordinator
 ``formation/<run>/alive/agent/<i>``     liveliness token        agent ``i`` (once it is ready)
