@@ -36,9 +36,8 @@ DOMAIN = 42
 ROUTER_START_S = 30.0
 
 
-def start_router(port: int) -> subprocess.Popen[bytes]:
-    proc = subprocess.Popen([sys.executable, "-m", "formation", "router", "--listen", f"tcp/127.0.0.1:{port}"],
-                            stderr=subprocess.PIPE)
+def start_router(endpoint: str) -> subprocess.Popen[bytes]:
+    proc = subprocess.Popen([sys.executable, "-m", "formation", "router", "--listen", endpoint], stderr=subprocess.PIPE)
     assert proc.stderr is not None
     deadline = time.monotonic() + ROUTER_START_S
     line = b""
@@ -125,10 +124,9 @@ def main() -> int:
     dt = float(re.search(r"(?m)^dt\s*=\s*([0-9.eE+-]+)", text).group(1))  # type: ignore[union-attr]
     agents = len(re.findall(r"(?m)^\[\[agents\]\]", text))
     rates: dict[str, list[float]] = {"without": [], "with": []}
-    router = start_router(free_port())
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    router = start_router(endpoint)
     try:
-        assert router.args
-        endpoint = str(router.args[-1])
         counter = Counter(endpoint)
         try:
             measure(args, text, dt, agents, endpoint, counter, rates)
