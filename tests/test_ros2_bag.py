@@ -296,3 +296,15 @@ def test_bad_flags_of_the_bridge_are_exit_2_before_any_session(
     line = one_error_line(err)
     assert needle in line
     assert flags[1] in line
+
+
+def test_thinning_keeps_the_first_each_due_and_the_last_instant() -> None:
+    """At 7 Hz on t = 0, 0.01, ..., 1.19 s: each instant is due 1/7 s = 0.1429 s after the last kept
+    one, so ticks 0, 15, 30, ..., 105 (the first at or after each due time); the next would be due
+    at 1.1929 s, after the last tick (1.19 s), which is kept anyway."""
+    from ros2.bag import kept_rows
+
+    t = np.arange(120) * 0.01
+    assert kept_rows(t, 7.0) == [0, 15, 30, 45, 60, 75, 90, 105, 119]
+    assert kept_rows(t, None) == list(range(120))
+    assert kept_rows(t[:1], 7.0) == [0]
