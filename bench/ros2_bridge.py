@@ -89,8 +89,9 @@ def run(spec: Path, out: Path, endpoint: str, ros2: bool) -> float:
 
 
 def measure(args: argparse.Namespace, text: str, dt: float, agents: int, endpoint: str, counter: Counter,
-            rates: dict[str, list[float]]) -> None:
-    """The interleaved runs, their ticks/s into ``rates``; each bridged run must deliver every pose."""
+            rates: dict[str, list[float]], loads: list[float]) -> None:
+    """The interleaved runs, their ticks/s into ``rates`` and the 1-minute load average after each
+    into ``loads``; each bridged run must deliver every pose."""
     with tempfile.TemporaryDirectory(prefix="bench-ros2-") as tmp_dir:
         tmp = Path(tmp_dir)
         spec = tmp / "spec.toml"
@@ -104,6 +105,7 @@ def measure(args: argparse.Namespace, text: str, dt: float, agents: int, endpoin
                 if kind == "with" and poses != (args.ticks + 1) * agents:
                     raise RuntimeError(f"the subscriber got {poses} poses, expected {(args.ticks + 1) * agents}")
                 rates[kind].append(rate)
+                loads.append(os.getloadavg()[0])
                 print(f"  run {r + 1} {kind:7} the bridge: {rate:7.1f} ticks/s, {samples} ROS samples "
                       f"(load {os.getloadavg()[0]:.1f})", flush=True)
 
@@ -124,12 +126,13 @@ def main() -> int:
     dt = float(re.search(r"(?m)^dt\s*=\s*([0-9.eE+-]+)", text).group(1))  # type: ignore[union-attr]
     agents = len(re.findall(r"(?m)^\[\[agents\]\]", text))
     rates: dict[str, list[float]] = {"without": [], "with": []}
+    loads: list[float] = []
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     router = start_router(endpoint)
     try:
         counter = Counter(endpoint)
         try:
-            measure(args, text, dt, agents, endpoint, counter, rates)
+            measure(args, text, dt, agents, endpoint, counter, rates, loads)
         finally:
             counter.session.close()  # type: ignore[no-untyped-call]
     finally:
@@ -137,7 +140,7 @@ def main() -> int:
         router.wait(30)
     ratio = statistics.median(rates["with"]) / statistics.median(rates["without"])
     results = {"spec": args.spec.name, "ticks": args.ticks, "reps": args.reps, "agents": agents,
-               "ticks_per_s": rates, "ratio_of_medians": ratio}
+               "ticks_per_s": rates, "ratio_of_medians": ratio, "load_average": loads}
     print(f"ticks/s without the bridge: {spread(rates['without'], '{:.1f}')}")
     print(f"ticks/s with the bridge:    {spread(rates['with'], '{:.1f}')}")
     print(f"with / without (medians):   {ratio:.3f}")
@@ -162,6 +165,10 @@ def markdown(doc: dict[str, Any]) -> str:
         f"| without the bridge | {spread(r['ticks_per_s']['without'], '{:.1f}')} |",
         f"| with the bridge | {spread(r['ticks_per_s']['with'], '{:.1f}')} |",
         f"| ratio of the medians | {r['ratio_of_medians']:.3f} |",
+        "",
+        f"1-minute load average after the runs: {spread(r.get('load_average', []), '{:.1f}')} "
+        f"({doc['machine']['cores']} cores; above the core count, other jobs shared the machine and the "
+        "figures say more about them than about the bridge).",
     ])
 
 
