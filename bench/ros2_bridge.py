@@ -5,13 +5,14 @@ Usage::
 
     python bench/ros2_bridge.py [--spec specs/rectangle_2d.toml] [--ticks 3000] [--reps 3] [--json FILE]
 
-Starts one ``formation router`` and a plain Zenoh client on it that subscribes to every ROS 2 data
-key of the bridge's domain (a ROS 2 tool echoing every topic: the bridge's messages are sent, not
-only built), then runs ``formation run SPEC --connect ROUTER`` without and with ``--ros2``,
-interleaved (A B B A A B ...: the machine drifts), and reports the coordinator's ticks/s (min /
-median / max) and the ratio of the medians. Each run with the bridge must deliver every tick's pose
-of every agent to the subscriber. ``--json FILE`` writes the figures through ``bench/record.py``
-(``bench/results/ros2_bridge.json`` is the committed one).
+Starts one ``formation router`` and a plain Zenoh client on it, then runs ``formation run SPEC
+--connect ROUTER`` three ways, interleaved (each kind in each position in turn: the machine
+drifts): without ``--ros2``; with it while the client subscribes to every ROS 2 data key of the
+bridge's domain (a ROS 2 tool echoing every topic: every message is built and sent); and with it
+while nobody listens (the bridge builds nothing). It reports the coordinator's ticks/s (min /
+median / max) and each bridged median over the median without. Each run with the subscriber must
+deliver every tick's pose of every agent to it. ``--json FILE`` writes the figures through
+``bench/record.py`` (``bench/results/ros2_bridge.json`` is the committed one).
 """
 
 from __future__ import annotations
@@ -32,6 +33,10 @@ from typing import Any
 from record import ROOT, spread, write
 
 DOMAIN = 42
+#: The three kinds of run: no bridge; the bridge and a subscriber of all its topics; the bridge alone.
+KINDS = ("without", "with", "idle")
+LABELS = {"without": "without the bridge:", "with": "with the bridge and a subscriber:",
+          "idle": "with the bridge, nobody listening:"}
 #: How long (s) the router gets to start listening.
 ROUTER_START_S = 30.0
 
@@ -63,7 +68,16 @@ class Counter:
         self.lock = threading.Lock()
         self.poses = 0
         self.samples = 0
-        self.session.declare_subscriber(f"{DOMAIN}/**", self._on_sample)
+        self.subscriber: Any = None
+
+    def listen(self, on: bool) -> None:
+        """Subscribe to every data key of the domain (``on``), or to none."""
+        if on and self.subscriber is None:
+            self.subscriber = self.session.declare_subscriber(f"{DOMAIN}/**", self._on_sample)
+        elif not on and self.subscriber is not None:
+            self.subscriber.undeclare()
+            self.subscriber = None
+        time.sleep(0.5)  # (the router propagates the (un)declaration to the bridge's matching status)
 
     def _on_sample(self, sample: Any) -> None:
         with self.lock:
@@ -96,18 +110,21 @@ def measure(args: argparse.Namespace, text: str, dt: float, agents: int, endpoin
         tmp = Path(tmp_dir)
         spec = tmp / "spec.toml"
         spec.write_text(re.sub(r"(?m)^duration\s*=.*$", f"duration = {args.ticks * dt!r}", text))
+        kinds = list(KINDS)
         for r in range(args.reps):
-            for kind in (("without", "with") if r % 2 == 0 else ("with", "without")):
+            for kind in kinds:
+                counter.listen(kind != "idle")
                 counter.take()
-                rate = run(spec, tmp / f"out-{r}-{kind}", endpoint, kind == "with")
+                rate = run(spec, tmp / f"out-{r}-{kind}", endpoint, kind != "without")
                 time.sleep(1.0)  # (the bridge's last samples may still be on their way)
                 poses, samples = counter.take()
                 if kind == "with" and poses != (args.ticks + 1) * agents:
                     raise RuntimeError(f"the subscriber got {poses} poses, expected {(args.ticks + 1) * agents}")
                 rates[kind].append(rate)
                 loads.append(os.getloadavg()[0])
-                print(f"  run {r + 1} {kind:7} the bridge: {rate:7.1f} ticks/s, {samples} ROS samples "
+                print(f"  run {r + 1} {LABELS[kind]:36} {rate:7.1f} ticks/s, {samples} ROS samples "
                       f"(load {os.getloadavg()[0]:.1f})", flush=True)
+            kinds = kinds[1:] + kinds[:1]  # (each kind in each position: the machine drifts)
 
 
 def main() -> int:
@@ -125,7 +142,7 @@ def main() -> int:
     text = args.spec.read_text()
     dt = float(re.search(r"(?m)^dt\s*=\s*([0-9.eE+-]+)", text).group(1))  # type: ignore[union-attr]
     agents = len(re.findall(r"(?m)^\[\[agents\]\]", text))
-    rates: dict[str, list[float]] = {"without": [], "with": []}
+    rates: dict[str, list[float]] = {kind: [] for kind in KINDS}
     loads: list[float] = []
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     router = start_router(endpoint)
@@ -138,12 +155,13 @@ def main() -> int:
     finally:
         router.terminate()
         router.wait(30)
-    ratio = statistics.median(rates["with"]) / statistics.median(rates["without"])
+    base = statistics.median(rates["without"])
+    ratios = {kind: statistics.median(rates[kind]) / base for kind in ("with", "idle")}
     results = {"spec": args.spec.name, "ticks": args.ticks, "reps": args.reps, "agents": agents,
-               "ticks_per_s": rates, "ratio_of_medians": ratio, "load_average": loads}
-    print(f"ticks/s without the bridge: {spread(rates['without'], '{:.1f}')}")
-    print(f"ticks/s with the bridge:    {spread(rates['with'], '{:.1f}')}")
-    print(f"with / without (medians):   {ratio:.3f}")
+               "ticks_per_s": rates, "ratio_of_medians": ratios, "load_average": loads}
+    for kind in KINDS:
+        ratio = f", {ratios[kind]:.3f} of the median without" if kind in ratios else ""
+        print(f"{LABELS[kind]:36} {spread(rates[kind], '{:.1f}')} ticks/s{ratio}")
     if args.json:
         print(f"wrote {write(args.json, 'ros2_bridge', results)}")
     return 0
@@ -156,15 +174,18 @@ def markdown(doc: dict[str, Any]) -> str:
         "## The live ROS 2 bridge's cost on lockstep speed",
         "",
         f"`formation run {r['spec']}` ({r['agents']} agents, {r['ticks']} lockstep ticks) without and with `--ros2`, "
-        f"{r['reps']} runs each, interleaved, with one plain Zenoh subscriber of every ROS 2 topic of the bridge "
-        "(it received every pose of every tick). The bridge is a niced listener of the world batches the "
-        "recorder gets (a few a second), so the target is at most 5 % off.",
+        f"{r['reps']} runs of each kind, interleaved: with one plain Zenoh subscriber of every ROS 2 topic of the "
+        "bridge (it received every pose of every tick), and with nobody listening (the bridge then builds "
+        "nothing). The bridge is a niced listener of the world batches the recorder gets (at most ten a "
+        "second); the target is at most 5 % slower.",
         "",
-        "| | ticks/s (min / median / max) |",
-        "|---|---|",
-        f"| without the bridge | {spread(r['ticks_per_s']['without'], '{:.1f}')} |",
-        f"| with the bridge | {spread(r['ticks_per_s']['with'], '{:.1f}')} |",
-        f"| ratio of the medians | {r['ratio_of_medians']:.3f} |",
+        "| | ticks/s (min / median / max) | median / median without |",
+        "|---|---|---|",
+        f"| without the bridge | {spread(r['ticks_per_s']['without'], '{:.1f}')} | 1 |",
+        f"| with the bridge and a subscriber of every topic | {spread(r['ticks_per_s']['with'], '{:.1f}')} | "
+        f"{r['ratio_of_medians']['with']:.3f} |",
+        f"| with the bridge, nobody listening | {spread(r['ticks_per_s']['idle'], '{:.1f}')} | "
+        f"{r['ratio_of_medians']['idle']:.3f} |",
         "",
         f"1-minute load average after the runs: {spread(r.get('load_average', []), '{:.1f}')} "
         f"({doc['machine']['cores']} cores; above the core count, other jobs shared the machine and the "

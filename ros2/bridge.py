@@ -11,7 +11,9 @@ with rmw_zenoh on the same router see the formation.
 The bridge only listens to the run (one more subscriber of its world batches, a few a second), so
 the run is unchanged: lockstep still equals the reference. The callbacks only queue; one loop
 decodes and publishes. A tick's ``cmd`` (the world velocity applied from it to the next tick) is
-published when the next tick arrives. The bridge exits 0 once the coordinator has been seen and
+published when the next tick arrives. A topic that no subscriber matches at that moment (Zenoh's
+matching status) is neither built nor serialized: with nobody listening the bridge costs almost
+nothing, and its sequence numbers count the samples it sent. The bridge exits 0 once the coordinator has been seen and
 is gone (and what it sent is published), 4 when no coordinator shows up within
 ``--wait-coordinator``, 128 + N on signal N.
 """
@@ -80,6 +82,11 @@ class Publication:
         # one holds back only the bridge (off the run's path), whose inbox is bounded.
         self.publisher = session.declare_publisher(self.key, congestion_control=zenoh.CongestionControl.BLOCK)
         self.token = declare_token(session, self.token_key)
+
+    def matched(self) -> bool:
+        """Whether some subscriber matches the data key now (a message nobody would get is not built)."""
+        status: Any = self.publisher.matching_status  # (a MatchingStatus in zenoh 1.10; its stub says bool)
+        return bool(getattr(status, "matching", status))
 
     def put(self, payload: bytes) -> None:
         """Publish one CDR payload with its attachment (sequence numbers from 1, source time now)."""
@@ -198,9 +205,12 @@ class BridgeProcess:
         if self.config.rate_hz is not None:
             self.due = t + 1.0 / self.config.rate_hz
         pubs = self.publications
-        pubs["/clock"].put(serialize(self.factory.clock(t), "rosgraph_msgs/msg/Clock"))
-        for channel, msg in self.factory.messages(t, p, state, velocity):
-            pubs[channel.topic].put(serialize(msg, channel.msgtype))
+        wanted = {topic for topic, pub in pubs.items() if pub.matched()}
+        if "/clock" in wanted:
+            pubs["/clock"].put(serialize(self.factory.clock(t), "rosgraph_msgs/msg/Clock"))
+        if wanted:
+            for channel, msg in self.factory.messages(t, p, state, velocity, wanted):
+                pubs[channel.topic].put(serialize(msg, channel.msgtype))
         self.published += 1
 
 

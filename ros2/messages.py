@@ -147,6 +147,7 @@ class RobotView:
         self.robot = robot
         self.width = robot.width
         self.has_heading = bool(getattr(robot.dynamics, "heading", False))
+        self.turns = bool(robot.turns)
         self.state_name: str | None = getattr(robot.dynamics, "state_name", None) if robot.width else None
 
     def frames(self, state: FloatArray | None) -> FloatArray:
@@ -162,7 +163,12 @@ class RobotView:
 
 
 class TickMessages:
-    """Builds the messages of one instant of ``model``'s formation (module docstring)."""
+    """Builds the messages of one instant of ``model``'s formation (module docstring).
+
+    What does not change from one instant to the next (the constant frames' quaternions, the
+    markers' pose, scale and colour, the errors' layout) is built once and shared by the messages
+    of every instant, and the instant's one header by all its messages: the serializer only reads
+    them."""
 
     def __init__(self, model: FormationModel, prefix: str = DEFAULT_PREFIX) -> None:
         self.model = model
@@ -170,87 +176,119 @@ class TickMessages:
         self.d = model.d
         self.view = RobotView(model)
         self.channels = channels(model, prefix)
-        self.label = "edges: " + " ".join(f"{self.ids[int(a)]}-{self.ids[int(b)]}" for a, b in model.edges)
-        t = typestore().types
-        self.T = t
-        self.header_cls, self.time_cls = t["std_msgs/msg/Header"], t["builtin_interfaces/msg/Time"]
+        self.frame_ids = [agent_frame_id(i) for i in self.ids]
+        T = typestore().types
+        self.T = T
+        self.header_cls, self.time_cls = T["std_msgs/msg/Header"], T["builtin_interfaces/msg/Time"]
+        self.point_cls, self.vector_cls = T["geometry_msgs/msg/Point"], T["geometry_msgs/msg/Vector3"]
+        self.quaternion_cls = T["geometry_msgs/msg/Quaternion"]
+        self.zero = self.vector_cls(x=0.0, y=0.0, z=0.0)
+        self.constant_frames: list[Any] | None = None
+        if not self.view.turns:  # the frames (and, without a heading, the pose orientations) never change
+            self.constant_frames = [self._quaternion(quaternion(f)) for f in self.view.frames(None)]
+        self.edge_rows = [int(i) for pair in model.edges for i in pair]
+        self.orient_rows = [int(i) for pair in model.orient_edges for i in pair]
+        label = "edges: " + " ".join(f"{self.ids[int(a)]}-{self.ids[int(b)]}" for a, b in model.edges)
+        m = len(model.edges)
+        self.layout = T["std_msgs/msg/MultiArrayLayout"](
+            dim=[T["std_msgs/msg/MultiArrayDimension"](label=label, size=m, stride=m)], data_offset=0)
+        self.edge_pairs = np.asarray(model.edges, dtype=np.int64).reshape(-1, 2)
+        self.distances = np.asarray(model.distances, dtype=np.float64)
+        self.marker_parts = {name: self._marker_parts(colour, width) for name, colour, width in
+                             (("distance", DISTANCE_COLOUR, DISTANCE_WIDTH),
+                              ("orientation", ORIENTATION_COLOUR, ORIENTATION_WIDTH))}
+
+    def _marker_parts(self, colour: tuple[float, float, float, float], width: float) -> dict[str, Any]:
+        T = self.T
+        empty = np.zeros(0, dtype=np.uint8)
+        unit = self.quaternion_cls(x=0.0, y=0.0, z=0.0, w=1.0)
+        return {
+            "pose": T["geometry_msgs/msg/Pose"](position=self.point_cls(x=0.0, y=0.0, z=0.0), orientation=unit),
+            "scale": self.vector_cls(x=width, y=0.0, z=0.0),
+            "color": T["std_msgs/msg/ColorRGBA"](r=colour[0], g=colour[1], b=colour[2], a=colour[3]),
+            "lifetime": T["builtin_interfaces/msg/Duration"](sec=0, nanosec=0),
+            "texture": T["sensor_msgs/msg/CompressedImage"](header=self._header(0), format="", data=empty),
+            "mesh_file": T["visualization_msgs/msg/MeshFile"](filename="", data=empty),
+        }
 
     def _header(self, ns: int) -> Any:
         return self.header_cls(stamp=self.time_cls(sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000),
                                frame_id=WORLD_FRAME)
 
-    def _point(self, p: FloatArray) -> Any:
-        return self.T["geometry_msgs/msg/Point"](x=float(p[0]), y=float(p[1]), z=float(p[2]) if self.d == 3 else 0.0)
+    def _point(self, p: list[float]) -> Any:
+        return self.point_cls(x=p[0], y=p[1], z=p[2] if self.d == 3 else 0.0)
 
-    def _vector(self, v: FloatArray) -> Any:
-        return self.T["geometry_msgs/msg/Vector3"](x=float(v[0]), y=float(v[1]), z=float(v[2]) if self.d == 3 else 0.0)
+    def _vector(self, v: list[float]) -> Any:
+        return self.vector_cls(x=v[0], y=v[1], z=v[2] if self.d == 3 else 0.0)
 
     def _quaternion(self, q: tuple[float, float, float, float]) -> Any:
-        return self.T["geometry_msgs/msg/Quaternion"](x=q[0], y=q[1], z=q[2], w=q[3])
+        return self.quaternion_cls(x=q[0], y=q[1], z=q[2], w=q[3])
 
     def messages(self, t: float, p: FloatArray, state: FloatArray | None = None,
-                 velocity: FloatArray | None = None) -> list[tuple[Channel, Any]]:
+                 velocity: FloatArray | None = None, wanted: set[str] | None = None) -> list[tuple[Channel, Any]]:
         """The messages at simulated time ``t`` (s) with positions ``p`` (n, d) m, the robot's state
         beyond position ``state`` (n, S) and the world velocity applied from now to the next
-        instant ``velocity`` (n, d) m/s (None: no ``cmd`` messages, e.g. at the last instant)."""
-        T, n = self.T, len(self.ids)
-        ns = stamp_ns(t)
-        frames = self.view.frames(state)
-        orientations = self.view.orientations(state, frames)
+        instant ``velocity`` (n, d) m/s (None: no ``cmd`` messages, e.g. at the last instant);
+        only those of the topics in ``wanted`` (None: all)."""
+        T, n, ch = self.T, len(self.ids), self.channels
+
+        def want(c: Channel) -> bool:
+            return wanted is None or c.topic in wanted
+
+        header = self._header(stamp_ns(t))
+        rows: list[list[float]] = np.asarray(p, dtype=np.float64).tolist()
         out: list[tuple[Channel, Any]] = []
-        for r in range(n):
-            pose = T["geometry_msgs/msg/Pose"](position=self._point(p[r]),
-                                               orientation=self._quaternion(orientations[r]))
-            out.append((self.channels[r], T[POSE](header=self._header(ns), pose=pose)))
-        if velocity is not None:
-            zero = T["geometry_msgs/msg/Vector3"](x=0.0, y=0.0, z=0.0)
-            for r in range(n):
-                twist = T["geometry_msgs/msg/Twist"](linear=self._vector(velocity[r]), angular=zero)
-                out.append((self.channels[n + r], T[TWIST](header=self._header(ns), twist=twist)))
-        transforms = [T["geometry_msgs/msg/TransformStamped"](
-            header=self._header(ns), child_frame_id=agent_frame_id(self.ids[r]),
-            transform=T["geometry_msgs/msg/Transform"](translation=self._vector(p[r]),
-                                                       rotation=self._quaternion(quaternion(frames[r]))))
-            for r in range(n)]
-        out.append((self.channels[2 * n], T[TF](transforms=transforms)))
-        out.append((self.channels[2 * n + 1], self._edges(ns, p)))
-        out.append((self.channels[2 * n + 2], self._errors(p)))
+        poses = [r for r in range(n) if want(ch[r])]
+        if poses or want(ch[2 * n]):
+            if self.constant_frames is not None:
+                rotations = self.constant_frames
+            else:
+                rotations = [self._quaternion(quaternion(f)) for f in self.view.frames(state)]
+        if poses:
+            if self.constant_frames is not None and not (self.view.has_heading and state is not None):
+                orientations = rotations
+            else:
+                orientations = [self._quaternion(q) for q in self.view.orientations(state, self.view.frames(state))]
+            pose_cls, stamped = T["geometry_msgs/msg/Pose"], T[POSE]
+            out += [(ch[r], stamped(header=header, pose=pose_cls(position=self._point(rows[r]),
+                                                                 orientation=orientations[r])))
+                    for r in poses]
+        cmds = [r for r in range(n) if want(ch[n + r])] if velocity is not None else []
+        if cmds:
+            twist_cls, stamped = T["geometry_msgs/msg/Twist"], T[TWIST]
+            speeds: list[list[float]] = np.asarray(velocity, dtype=np.float64).tolist()
+            out += [(ch[n + r], stamped(header=header, twist=twist_cls(linear=self._vector(speeds[r]),
+                                                                       angular=self.zero)))
+                    for r in cmds]
+        if want(ch[2 * n]):
+            transform_cls, tf_cls = T["geometry_msgs/msg/Transform"], T["geometry_msgs/msg/TransformStamped"]
+            transforms = [tf_cls(header=header, child_frame_id=self.frame_ids[r],
+                                 transform=transform_cls(translation=self._vector(rows[r]), rotation=rotations[r]))
+                          for r in range(n)]
+            out.append((ch[2 * n], T[TF](transforms=transforms)))
+        if want(ch[2 * n + 1]):
+            out.append((ch[2 * n + 1], self._edges(header, rows)))
+        if want(ch[2 * n + 2]):
+            out.append((ch[2 * n + 2], self._errors(p)))
         return out
 
-    def _marker(self, ns: int, name: str, key: int, pairs: NDArray[np.int64], p: FloatArray,
-                colour: tuple[float, float, float, float], width: float) -> Any:
-        T = self.T
-        points = [self._point(p[int(i)]) for pair in pairs for i in pair]
-        origin = T["geometry_msgs/msg/Point"](x=0.0, y=0.0, z=0.0)
-        unit = T["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=0.0, w=1.0)
-        identity = T["geometry_msgs/msg/Pose"](position=origin, orientation=unit)
-        marker: Any = T["visualization_msgs/msg/Marker"]
-        return marker(
-            header=self._header(ns), ns=name, id=key, type=marker.LINE_LIST, action=marker.ADD, pose=identity,
-            scale=T["geometry_msgs/msg/Vector3"](x=width, y=0.0, z=0.0),
-            color=T["std_msgs/msg/ColorRGBA"](r=colour[0], g=colour[1], b=colour[2], a=colour[3]),
-            lifetime=T["builtin_interfaces/msg/Duration"](sec=0, nanosec=0), frame_locked=False, points=points,
-            colors=[], texture_resource="",
-            texture=T["sensor_msgs/msg/CompressedImage"](header=self._header(ns), format="",
-                                                         data=np.zeros(0, dtype=np.uint8)),
-            uv_coordinates=[], text="", mesh_resource="",
-            mesh_file=T["visualization_msgs/msg/MeshFile"](filename="", data=np.zeros(0, dtype=np.uint8)),
-            mesh_use_embedded_materials=False)
+    def _marker(self, header: Any, name: str, key: int, ends: list[int], rows: list[list[float]]) -> Any:
+        marker: Any = self.T["visualization_msgs/msg/Marker"]
+        return marker(header=header, ns=name, id=key, type=marker.LINE_LIST, action=marker.ADD, frame_locked=False,
+                      points=[self._point(rows[i]) for i in ends], colors=[], texture_resource="",
+                      uv_coordinates=[], text="", mesh_resource="", mesh_use_embedded_materials=False,
+                      **self.marker_parts[name])
 
-    def _edges(self, ns: int, p: FloatArray) -> Any:
-        markers = [self._marker(ns, "distance", 0, self.model.edges, p, DISTANCE_COLOUR, DISTANCE_WIDTH)]
-        if len(self.model.orient_edges):
-            markers.append(self._marker(ns, "orientation", 1, self.model.orient_edges, p, ORIENTATION_COLOUR,
-                                        ORIENTATION_WIDTH))
+    def _edges(self, header: Any, rows: list[list[float]]) -> Any:
+        markers = [self._marker(header, "distance", 0, self.edge_rows, rows)]
+        if self.orient_rows:
+            markers.append(self._marker(header, "orientation", 1, self.orient_rows, rows))
         return self.T[MARKERS](markers=markers)
 
     def _errors(self, p: FloatArray) -> Any:
-        from formation.metrics import distance_errors
-
-        T, m = self.T, len(self.model.edges)
-        layout = T["std_msgs/msg/MultiArrayLayout"](
-            dim=[T["std_msgs/msg/MultiArrayDimension"](label=self.label, size=m, stride=m)], data_offset=0)
-        return T[ERRORS](layout=layout, data=np.asarray(distance_errors(self.model, p), dtype=np.float64))
+        """``|p_j - p_i| - d_ij`` (m) per edge, the definition of :func:`formation.metrics.distance_errors`."""
+        z = p[self.edge_pairs[:, 1]] - p[self.edge_pairs[:, 0]]
+        return self.T[ERRORS](layout=self.layout, data=np.sqrt((z * z).sum(axis=1)) - self.distances)
 
     def clock(self, t: float) -> Any:
         ns = stamp_ns(t)

@@ -52,7 +52,7 @@ class RosListener:
     """A plain Zenoh client: every sample on ``<domain>/**`` (key, payload, attachment) and the
     liveliness tokens under ``@ros2_lv/<domain>/**``."""
 
-    def __init__(self, endpoint: str, domain: int) -> None:
+    def __init__(self, endpoint: str, domain: int, data: bool = True) -> None:
         import zenoh
 
         cfg = zenoh.Config()
@@ -64,7 +64,8 @@ class RosListener:
         self.tokens: set[str] = set()
         self.changed = threading.Condition()
         self.session.liveliness().declare_subscriber(f"@ros2_lv/{domain}/**", self._token, history=True)
-        self.session.declare_subscriber(f"{domain}/**", self._sample)
+        if data:  # (without: only the tokens)
+            self.session.declare_subscriber(f"{domain}/**", self._sample)
 
     def _token(self, sample: Any) -> None:
         import zenoh

@@ -5,7 +5,9 @@ As shipped, the SDK fetches message definitions with git at run time; here it ru
 the definitions given locally: ``.msg`` files written from rosbags' Jazzy typestore into a
 directory the SDK's message registry is pointed at. The SDK computes the RIHS01 hash and the key
 expression itself (the bridge's are not given to it), so receiving anything means both sides
-agree on the key. It runs in a child process (its session is a process-wide singleton).
+agree on the key. It is the only subscriber of any data key, so the bridge, which builds only the
+topics someone matches, sends it that one topic. It runs in a child process (its session is a
+process-wide singleton).
 """
 
 from __future__ import annotations
@@ -67,7 +69,9 @@ def test_zenoh_ros2_sdk_receives_the_poses_offline(tmp_path: Path) -> None:
     domain = 3
     out = tmp_path / "run"
     with router(PORTS) as endpoint:
-        listener = RosListener(endpoint, domain)  # (to see when the SDK's subscription token is there)
+        # Tokens only (to see when the SDK's subscription is there): the SDK is the one subscriber of
+        # any data, so the bridge builds and sends only the pose topic it matches.
+        listener = RosListener(endpoint, domain, data=False)
         bridge = subprocess.Popen(formation("ros2", str(spec), "--connect", endpoint, "--run-id", "sdk-t",
                                             "--domain", str(domain)), stderr=subprocess.PIPE, text=True)
         client = subprocess.Popen([sys.executable, "-c", CLIENT, str(definitions), endpoint, str(domain),
