@@ -176,7 +176,9 @@ def markdown(doc: dict[str, Any]) -> str:
         f"`formation run {r['spec']}` ({r['agents']} agents, {r['ticks']} lockstep ticks) without and with `--ros2`, "
         f"{r['reps']} runs of each kind, interleaved: with one plain Zenoh subscriber of every ROS 2 topic of the "
         "bridge (it received every pose of every tick), and with nobody listening (the bridge then builds "
-        "nothing). The bridge is a niced listener of the world batches the recorder gets (at most ten a "
+        "nothing). The subscriber runs on the same cores, so its own work (a Python callback per sample, 12 "
+        "a tick) is part of the first bridged figure; a ROS 2 host usually listens from another machine. "
+        "The bridge is a niced listener of the world batches the recorder gets (at most ten a "
         "second); the target is at most 5 % slower.",
         "",
         "| | ticks/s (min / median / max) | median / median without |",
