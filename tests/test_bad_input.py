@@ -50,6 +50,7 @@ ARGS: dict[str, list[str]] = {
     "sweep": ["--out", "{out}", "--noise", "0,0.01", "--seeds", "2"],
     "compose": ["--out", "{out}"],
     "secrets": ["--run-id", "bad-input", "--out", "{out}"],
+    "ros2": [],  # (it writes nothing)
 }
 
 #: Specs that are not specs at all: (case id, writer of the file at the given path, expected message).
