@@ -38,6 +38,8 @@ from transport.security import RECORDER_USER
 AGENT_EXIT_S = 4.0
 #: After SIGTERM, how long before SIGKILL (s).
 TERM_GRACE_S = 3.0
+#: How long ``formation run --ros2`` waits for the bridge to listen before it starts the run (s).
+ROS2_READY_S = 60.0
 #: After an interrupt is forwarded, how long the coordinator gets to write its outputs (s).
 INTERRUPT_GRACE_S = 15.0
 
@@ -105,8 +107,9 @@ class Launcher:
     secrets_root: Path | None = None
     started_wall: float = 0.0  # time.time() at the start (parts older than this are not this run's)
 
-    def _start(self, role: str, args: list[str], stderr: int | None = None) -> Child:
-        proc = subprocess.Popen(formation_command(*args), stdin=subprocess.DEVNULL, stderr=stderr, process_group=0,
+    def _start(self, role: str, args: list[str], stderr: int | None = None, stdout: int | None = None) -> Child:
+        proc = subprocess.Popen(formation_command(*args), stdin=subprocess.DEVNULL, stdout=stdout, stderr=stderr,
+                                process_group=0,
                                 preexec_fn=die_with_parent)
         child = Child(role, proc)
         self.children.append(child)
@@ -130,6 +133,25 @@ class Launcher:
         self.router = self._start("router", ["router", "--listen", endpoint, "--lease-ms", str(self.lease_ms),
                                              "--quiet", *extra], stderr=subprocess.PIPE)
         return endpoint
+
+    def _start_ros2(self, common: list[str]) -> None:
+        """Start ``formation ros2`` and wait for its line on stdout: it then listens to the run."""
+        import select
+
+        child = self._start("ros2", ["ros2", self.spec_path, *common, "--domain", str(self.ros2_domain)],
+                            stdout=subprocess.PIPE)
+        assert child.proc.stdout is not None
+        deadline = time.monotonic() + ROS2_READY_S
+        while time.monotonic() < deadline and not self.interrupts:
+            ready, _, _ = select.select([child.proc.stdout], [], [], 0.1)
+            if ready:
+                if child.proc.stdout.readline():
+                    return
+                raise RunError(f"the ROS 2 bridge (formation ros2) exited with code {child.proc.wait()} before "
+                               "it was ready (its message above)")
+        if self.interrupts:
+            raise KeyboardInterrupt  # (run() returns 128 + the signal and stops what was started)
+        raise RunError(f"the ROS 2 bridge (formation ros2) was not ready within {ROS2_READY_S:g} s")
 
     def _write_secrets(self) -> None:
         """``--secure``: fresh credentials and the access-control policy in a private temp dir."""
@@ -161,8 +183,8 @@ class Launcher:
                 self._write_secrets()
             endpoint = self.connect if self.connect else self._start_router()
             common = self._piece_args(endpoint)
-            if self.ros2_domain is not None:  # (first: it should be listening by tick 0)
-                self._start("ros2", ["ros2", self.spec_path, *common, "--domain", str(self.ros2_domain)])
+            if self.ros2_domain is not None:  # (first, and awaited: it hears every tick from tick 0)
+                self._start_ros2(common)
             if self.record:
                 live = ["--viewer", self.live_url] if self.live_url else []
                 rid = ["--recording-id", self.recording_id] if self.recording_id else []

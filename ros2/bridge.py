@@ -138,6 +138,8 @@ class BridgeProcess:
             s.declare_subscriber(k.world, lambda sample: self._queue("world", sample.payload.to_bytes()))
             watch_tokens(s, k.alive_coordinator, lambda _key, alive: self._queue("coordinator", alive))
             self.declare()  # (last: once the ROS graph sees the bridge, it listens to the run)
+            print(f"formation ros2: run {k.run_id!r} on ROS domain {self.config.domain} as node "
+                  f"{self.config.node!r}, {len(self.publications)} topics", flush=True)  # (formation run waits for it)
             code, message = self._work()
         finally:
             for signum, handler in previous.items():

@@ -133,7 +133,7 @@ def check_samples(listener: RosListener, out: Path, spec: Path, domain: int, com
                 assert got == (p[k, row, 0], p[k, row, 1], 0.0), (topic, k)
             if complete:
                 assert ticks == list(range(len(t)))
-            else:  # the bridge started with the run: it may have joined a few ticks late
+            else:  # (a bridge that joined late: the ticks from then on)
                 assert ticks == list(range(ticks[0], len(t))), ticks[:5]
     assert len(gids) == len(keys)
 
@@ -205,7 +205,7 @@ def test_run_with_ros2_starts_the_bridge(tmp_path: Path) -> None:
                 assert listener.changed.wait_for(lambda: not listener.tokens, timeout=WAIT_S)
         finally:
             listener.close()
-    check_samples(listener, out, spec, domain, complete=False)
+    check_samples(listener, out, spec, domain, complete=True)  # (the run waited for the bridge)
     with np.load(out / "trajectory.npz") as f:
         assert np.array_equal(f["p"], reference(spec).p)
 
