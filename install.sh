@@ -2,7 +2,8 @@
 # One-command setup: a virtual environment in .venv with the project, its dependencies and the
 # test tools, and Rerun's analytics prompt disabled.
 #   ./install.sh            # the emulator and its tests
-#   ./install.sh --browser  # also Debian's chromium + playwright for the browser review test (root, apt)
+#   ./install.sh --browser  # also Debian's chromium, openssl and playwright (root, apt), or fail:
+#                           # what the browser and TLS tests need (CI runs them; a skip there fails)
 set -euo pipefail
 cd "$(dirname "$0")"
 PYTHON="${PYTHON:-python3}"
@@ -16,14 +17,21 @@ PY
 .venv/bin/python -m pip install --quiet -e ".[dev]"
 .venv/bin/rerun analytics disable >/dev/null
 if [ "${1:-}" = "--browser" ]; then
-  if command -v apt-get >/dev/null 2>&1 && [ "$(id -u)" = 0 ]; then
-    if ! command -v chromium >/dev/null 2>&1; then
-      apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null \
-        || echo "install.sh: chromium could not be installed; the browser test will be skipped" >&2
+  # what the tests that CI must not skip need beyond Python: chromium (browser review) and the
+  # openssl CLI (TLS test certificates); without them this fails, so CI cannot skip them silently
+  missing=()
+  command -v chromium >/dev/null 2>&1 || missing+=(chromium)
+  command -v openssl >/dev/null 2>&1 || missing+=(openssl)
+  if [ "${#missing[@]}" -gt 0 ]; then
+    if ! command -v apt-get >/dev/null 2>&1 || [ "$(id -u)" != 0 ]; then
+      echo "install.sh: --browser: ${missing[*]} missing, and installing them needs root and apt-get" >&2
+      exit 1
     fi
-  else
-    echo "install.sh: --browser needs root and apt-get; the browser test will be skipped" >&2
+    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq "${missing[@]}" >/dev/null \
+      || { echo "install.sh: --browser: apt-get could not install ${missing[*]}" >&2; exit 1; }
   fi
   .venv/bin/python -m pip install --quiet playwright
+  .venv/bin/python -c "import playwright.sync_api" \
+    || { echo "install.sh: --browser: the playwright package does not import" >&2; exit 1; }
 fi
 echo "installed: .venv/bin/formation ($(.venv/bin/formation --help >/dev/null && echo ok); $(.venv/bin/formation info | head -1))"

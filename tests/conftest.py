@@ -1,8 +1,11 @@
-"""Shared fixtures: the paper's specs as editable dicts, and the CLI run in-process."""
+"""Shared fixtures: the paper's specs as editable dicts, the CLI run in-process, the no-process
+tripwire; and, under ``CI=true``, a skip that is not on :data:`ALLOWED_SKIPS` fails the test."""
 
 from __future__ import annotations
 
+import _posixsubprocess
 import copy
+import multiprocessing.process
 import os
 import signal
 import subprocess
@@ -24,6 +27,43 @@ SPECS = ROOT / "specs"
 # interrupted. A handler (unlike SIG_IGN) is reset to the default in every child at exec.
 if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
     signal.signal(signal.SIGINT, signal.default_int_handler)
+
+
+#: The only skips a CI run may have (``CI=true``), by the start of their reason, each with why it is
+#: allowed there; README.md ("Skips you may see") lists the same. Any other skip under CI fails the
+#: test with its reason: a missing browser or openssl (``./install.sh --browser`` installs both),
+#: no network namespaces, a Python that is not the Dockerfile's.
+ALLOWED_SKIPS = {
+    "the hypervisor stole": "real-time convergence cannot be judged when a hypervisor steals over 10 % of the CPU; "
+                            "test_realtime_under_load.py judges it with wide margins whatever the steal",
+}
+
+
+def ci() -> bool:
+    """Whether this is a CI run (``CI`` set to true, as CI services do)."""
+    return os.environ.get("CI", "").strip().lower() in ("true", "1", "yes")
+
+
+def skip_reason(report: pytest.TestReport) -> str:
+    """The reason of a skipped test's report (pytest keeps it as ``(file, line, "Skipped: reason")``)."""
+    longrepr = report.longrepr
+    text = longrepr[2] if isinstance(longrepr, tuple) else str(longrepr)
+    return text.removeprefix("Skipped: ")
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_makereport(item: pytest.Item, call: pytest.CallInfo[None]) -> Iterator[None]:
+    """Under CI, a skip not on :data:`ALLOWED_SKIPS` becomes a failure that names its reason."""
+    outcome = yield
+    report: pytest.TestReport = outcome.get_result()  # type: ignore[attr-defined]
+    if not (ci() and report.skipped) or hasattr(report, "wasxfail"):
+        return
+    reason = skip_reason(report)
+    if any(reason.startswith(allowed) for allowed in ALLOWED_SKIPS):
+        return
+    report.outcome = "failed"
+    report.longrepr = (f"skipped under CI=true, where only the skips of tests/conftest.py ALLOWED_SKIPS "
+                       f"(README, \"Skips you may see\") may happen: {reason}")
 
 
 def spec_dict(name: str) -> dict[str, Any]:
@@ -61,7 +101,12 @@ class TripwireError(AssertionError):
 
 @pytest.fixture
 def no_processes_or_sessions(monkeypatch: pytest.MonkeyPatch) -> Iterator[None]:
-    """Fail on any attempt to start a process or open a Zenoh session; no child left afterwards."""
+    """Fail on any attempt to start a process or open a Zenoh session; no child left afterwards.
+
+    Every way this project starts a process ends in one of the patched calls: ``subprocess`` and
+    multiprocessing's spawn and forkserver contexts (a ``ProcessPoolExecutor``, the sweep's pool)
+    in ``_posixsubprocess.fork_exec``, the fork context in ``os.fork``; a multiprocessing
+    ``Process.start`` trips before it gets there."""
     import zenoh
 
     def trip(what: str) -> Callable[..., NoReturn]:
@@ -76,6 +121,8 @@ def no_processes_or_sessions(monkeypatch: pytest.MonkeyPatch) -> Iterator[None]:
     monkeypatch.setattr(subprocess, "Popen", trip("subprocess.Popen"))
     monkeypatch.setattr(os, "fork", trip("os.fork"))
     monkeypatch.setattr(os, "posix_spawn", trip("os.posix_spawn"))
+    monkeypatch.setattr(_posixsubprocess, "fork_exec", trip("_posixsubprocess.fork_exec"))
+    monkeypatch.setattr(multiprocessing.process.BaseProcess, "start", trip("multiprocessing Process.start"))
     monkeypatch.setattr(zenoh, "open", trip("zenoh.open"))
     yield
     assert set(children(os.getpid())) <= before

@@ -22,13 +22,12 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+import zenoh
 
 from formation.errors import UsageError
 from transport import security
 from transport.keys import KeySpace
 from transport.processes import free_port
-
-zenoh = pytest.importorskip("zenoh")
 
 PORTS = (22400, 22999)
 #: The rectangle's neighbour sets (edges 1-2, 1-3, 1-4, 2-3, 3-4).
