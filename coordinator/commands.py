@@ -24,8 +24,9 @@ def register(sub: Any) -> None:
         description="Run SPEC over Zenoh: start a router on a free loopback port (unless --connect is given), "
                     "`formation coordinator` and one `formation agent --id N` process per agent; write "
                     "DIR/summary.json (backend \"zenoh\"), DIR/trajectory.npz and DIR/recording.rrd. "
-                    "Ctrl-C stops every process, keeps the outputs so far and exits 130; otherwise the exit "
-                    "code is the coordinator's (3: an agent was lost with on_agent_loss = \"abort\").",
+                    "Ctrl-C stops every process, keeps the outputs so far and exits 130 (143 for SIGTERM); "
+                    "otherwise the exit code is the coordinator's (3: an agent was lost with "
+                    "on_agent_loss = \"abort\").",
         epilog=_EPILOG_PIECES)
     p.add_argument("spec", metavar="SPEC", help="formation spec file (.toml)")
     p.add_argument("--out", required=True, metavar="DIR", help="output directory (created if missing)")

@@ -8,7 +8,7 @@ or at ``--scheduler``) with the backend's job (:mod:`experiments.runner`). Every
 yields, in whatever order the runs finish, is appended to the results at once: one code path for
 the results whatever the engine. Ctrl-C (or SIGTERM) stops the work: the runs that finished are
 kept, the others are cancelled (zenoh runs in progress are stopped and discarded), the results
-file is rewritten sorted and the command exits 130. A scheduler that goes away is the same with
+file is rewritten sorted and the command exits 130 (143 after a SIGTERM). A scheduler that goes away is the same with
 exit 4.
 """
 
@@ -22,7 +22,6 @@ from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
-from types import FrameType
 
 import numpy as np
 from numpy.typing import NDArray
@@ -32,7 +31,7 @@ from experiments.grid import Axes, Point, apply_point
 from experiments.predict import Predicted, predict
 from experiments.results import Key, ResultStore, RunKey
 from experiments.runner import ReferenceJob, RunOutcome, RunTask, ZenohJob
-from formation.errors import RunError
+from formation.errors import RunError, raise_terminated
 from formation.spec import FormationSpec
 
 FloatArray = NDArray[np.float64]
@@ -98,11 +97,9 @@ def build_tasks(config: SweepConfig, done: set[Key]) -> tuple[list[RunTask], int
 
 @contextmanager
 def _sigterm_as_interrupt() -> Iterator[None]:
-    """Treat SIGTERM like Ctrl-C while the sweep runs (so children are stopped, results kept)."""
-    def handler(_signum: int, _frame: FrameType | None) -> None:
-        raise KeyboardInterrupt
-
-    previous = signal.signal(signal.SIGTERM, handler)
+    """Treat SIGTERM like Ctrl-C while the sweep runs (so children are stopped, results kept); the
+    command then exits 143, not 130 (:class:`~formation.errors.Terminated`)."""
+    previous = signal.signal(signal.SIGTERM, raise_terminated)
     try:
         yield
     finally:

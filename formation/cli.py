@@ -5,7 +5,8 @@ Each subcommand lives in a module that exposes ``register(subparsers)``: the cor
 points of group ``formation.commands`` in ``pyproject.toml`` (:mod:`formation.extensions`), so the
 core never names an adapter. Heavy imports (zenoh, rerun, matplotlib) happen inside the handlers,
 so ``formation check`` stays fast. A :class:`~formation.errors.FormationError` becomes one line on stderr
-(``formation: error: ...``) and its exit code; anything else is a bug and shows a traceback.
+(``formation: error: ...``) and its exit code; Ctrl-C exits 130, a :class:`~formation.errors.Terminated`
+(SIGTERM) 128 + the signal; anything else is a bug and shows a traceback.
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ from collections.abc import Sequence
 # decompositions on a loaded 2-core machine). Must be set before numpy is first imported.
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
-from formation.errors import FormationError
+from formation.errors import FormationError, Terminated
 
 
 class _Parser(argparse.ArgumentParser):
@@ -60,6 +61,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except FormationError as err:
         print(f"formation: error: {err}", file=sys.stderr)
         return err.exit_code
+    except Terminated as err:  # (a KeyboardInterrupt: before it)
+        print(f"formation: interrupted by {signal.Signals(err.signum).name}", file=sys.stderr)
+        return 128 + err.signum
     except KeyboardInterrupt:
         print("formation: interrupted", file=sys.stderr)
         return 128 + signal.SIGINT

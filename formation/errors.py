@@ -58,3 +58,17 @@ class RunError(FormationError):
     """A distributed run that could not start or complete (router unreachable, timeouts; exit 4)."""
 
     exit_code = 4
+
+
+class Terminated(KeyboardInterrupt):
+    """A stop signal other than Ctrl-C (SIGTERM: a service manager, ``docker stop``) handled like
+    Ctrl-C; the CLI exits ``128 + signum`` (143 for SIGTERM) instead of 130 and names the signal."""
+
+    def __init__(self, signum: int) -> None:
+        self.signum = signum
+        super().__init__(signum)
+
+
+def raise_terminated(signum: int, _frame: object) -> None:
+    """A signal handler that raises :class:`Terminated` (install it for SIGTERM in the main thread)."""
+    raise Terminated(signum)

@@ -8,10 +8,9 @@ import os
 import signal
 import sys
 from pathlib import Path
-from types import FrameType
 from typing import Any
 
-from formation.errors import UsageError
+from formation.errors import UsageError, raise_terminated
 from formation.outputs import SPEC_COPY
 from recording.run_files import load_run, run_dir
 
@@ -105,10 +104,6 @@ def _port(value: int, flag: str) -> None:
         raise UsageError(f"{flag}: expected a port in 1..65535, got {value}")
 
 
-def _raise_interrupt(signum: int, frame: FrameType | None) -> None:
-    raise KeyboardInterrupt
-
-
 def cmd_view(args: argparse.Namespace) -> int:
     out = run_dir(args.dir)
     rrd = out / RECORDING
@@ -125,7 +120,7 @@ def cmd_view(args: argparse.Namespace) -> int:
     _port(args.grpc_port, "--grpc-port")
     if args.web_port == args.grpc_port:
         raise UsageError(f"--web-port and --grpc-port must differ, both are {args.web_port}")
-    previous = signal.signal(signal.SIGTERM, _raise_interrupt)  # SIGTERM stops the server like Ctrl-C
+    previous = signal.signal(signal.SIGTERM, raise_terminated)  # SIGTERM stops the server like Ctrl-C (exit 143)
     try:
         with serve_web(rrd, args.web_port, args.grpc_port) as viewer:
             print(viewer.url, flush=True)

@@ -226,6 +226,46 @@ def test_dead_coordinator_makes_agents_exit_within_seconds(tmp_path: Path) -> No
                             r"\d+; stopping\n", err), err
 
 
+@pytest.mark.parametrize("who", ["coordinator", "agent"])
+def test_sigterm_on_coordinator_or_agent_exits_143_and_keeps_the_outputs(tmp_path: Path, who: str) -> None:
+    """``formation coordinator`` and ``formation agent`` started by hand (as under Compose or a
+    service manager) exit 128 + 15 on SIGTERM. The coordinator names the signal and writes its
+    outputs, an exact prefix of the reference; a SIGTERMed agent is a lost agent to the coordinator
+    (exit 3), whose outputs are kept all the same."""
+    spec = write_spec(tmp_path, "rectangle_2d", ticks=LONG)
+    out = tmp_path / "out"
+    run_id = new_run_id(f"term-{who}")
+    with router() as endpoint:
+        common = ["--connect", endpoint, "--run-id", run_id, "--no-record"]
+        agents = [subprocess.Popen(formation("agent", str(spec), "--id", str(i), *common),
+                                   stderr=subprocess.PIPE, text=True) for i in (1, 2, 3, 4)]
+        coordinator = subprocess.Popen(formation("coordinator", str(spec), "--out", str(out), "--quiet", *common),
+                                       stderr=subprocess.PIPE, text=True)
+        watcher = TruthWatcher(endpoint, run_id)
+        try:
+            watcher.wait_tick(50)
+            victim = coordinator if who == "coordinator" else agents[2]
+            victim.send_signal(signal.SIGTERM)
+            errors = {p.pid: p.communicate(timeout=60)[1] for p in [coordinator, *agents]}
+        finally:
+            watcher.close()
+            for p in [*agents, coordinator]:
+                stop(p)
+    assert victim.returncode == 128 + signal.SIGTERM, errors[victim.pid]
+    s = summary(out)
+    if who == "coordinator":
+        assert errors[coordinator.pid] == (f"formation: interrupted by SIGTERM at tick {s['ticks']}; "
+                                           f"outputs written to {out}\n")
+        assert (s["status"], s["error"]) == ("interrupted", f"interrupted by SIGTERM at tick {s['ticks']}")
+    else:
+        assert coordinator.returncode == 3, errors[coordinator.pid]
+        assert s["status"] == "agent-lost"
+        assert errors[coordinator.pid].endswith(f"formation: error: {s['error']}\n"), errors[coordinator.pid]
+        assert s["error"].startswith("agent 3 lost at tick ")
+    assert s["ticks"] >= 50
+    assert_prefix_of_reference(spec, out, s["ticks"])
+
+
 def test_freeze_policy_keeps_going_with_the_lost_agent_frozen(tmp_path: Path) -> None:
     spec = write_spec(tmp_path, "rectangle_2d", ticks=600, run={"on_agent_loss": "freeze"})
     out = tmp_path / "out"

@@ -74,8 +74,9 @@ def test_view_web_serves_and_stops_cleanly(run_dir: Path, sig: signal.Signals) -
         assert kids, "the viewer server runs as a child"
         proc.send_signal(sig)
         _, err = proc.communicate(timeout=20)
-        assert proc.returncode == 130
-        assert err.splitlines()[-1] == "formation: interrupted"
+        assert proc.returncode == 128 + sig  # 130 for Ctrl-C, 143 for a SIGTERM (README, exit codes)
+        assert err.splitlines()[-1] == ("formation: interrupted" if sig == signal.SIGINT
+                                        else "formation: interrupted by SIGTERM")
         assert not wait_gone(list(kids), 5.0)
         with socket.socket() as s:
             assert s.connect_ex(("127.0.0.1", web)) != 0

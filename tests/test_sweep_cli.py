@@ -228,9 +228,11 @@ def test_zenoh_backend_gives_the_reference_rows(tmp_path: Path) -> None:
 
 @pytest.mark.slow
 @pytest.mark.skipif(not _zenoh_ok(), reason="`formation run` (coordinator.commands) is not installed")
-@pytest.mark.parametrize(("sig", "code"), [(signal.SIGINT, 130), (signal.SIGKILL, -signal.SIGKILL)])
+@pytest.mark.parametrize(("sig", "code"),
+                         [(signal.SIGINT, 130), (signal.SIGTERM, 143), (signal.SIGKILL, -signal.SIGKILL)])
 def test_ctrl_c_stops_zenoh_runs_and_every_process(tmp_path: Path, sig: signal.Signals, code: int) -> None:
-    """Ctrl-C is forwarded to the runs; a sweep killed outright takes them along all the same."""
+    """Ctrl-C (or a SIGTERM, exit 143) is forwarded to the runs; a sweep killed outright takes them
+    along all the same."""
     out = tmp_path / "zi"
     proc = subprocess.Popen(
         [sys.executable, "-m", "formation", "sweep", RECTANGLE, "--backend", "zenoh", "--jobs", "2", "--seeds", "2",
