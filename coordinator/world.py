@@ -3,7 +3,8 @@
 Callbacks hand what arrives to the core under one lock and carry out what it returns at once (the
 last command of a lockstep tick puts the next truths). The main thread sleeps until the core's
 next deadline or a housekeeping period, draws the progress bar and writes the ``trajectory.npz``
-checkpoints (after tick 0, then every :data:`CHECKPOINT_S`); :mod:`coordinator.outputs` the end.
+checkpoints (every :data:`CHECKPOINT_S`; the first, tick 0 alone, is written before tick 0's
+truths are put); :mod:`coordinator.outputs` the end.
 """
 
 from __future__ import annotations
@@ -42,7 +43,7 @@ if TYPE_CHECKING:
     import zenoh
 
 
-#: Seconds between checkpoints of trajectory.npz during a run (the first one follows tick 0).
+#: Seconds between checkpoints of trajectory.npz during a run (the first, tick 0, precedes its truths).
 CHECKPOINT_S = 2.0
 #: The main thread looks at the time (progress, checkpoints, liveliness) at least this often (s).
 HOUSEKEEPING_S = 0.1
@@ -77,6 +78,7 @@ class CoordinatorProcess:
         self.agent_of = {config.keys.command(i): i for i in self.core.ids}
         self.report_of = {config.keys.report(i): i for i in self.core.ids}
         self.closed = False  # as AgentProcess.closed: run() is over, the session closes next
+        self.tick0_written = False  # trajectory.npz holds tick 0 (written before its truths are put)
 
     def _dispatch(self, outs: list[CoordinatorOutput]) -> None:
         """Carry out the core's outputs (called with the lock held); nothing once :attr:`closed`."""
@@ -84,6 +86,8 @@ class CoordinatorProcess:
             return
         for out in outs:
             if type(out) is TruthOut:
+                if not self.tick0_written:  # before the first truth leaves: a crash from here on keeps tick 0
+                    self._write_trajectory_locked()
                 self.truth_pubs[out.row].put(out.payload)
             elif type(out) is ControlOut:
                 self.control_pub.put(out.payload)
@@ -188,3 +192,9 @@ class CoordinatorProcess:
         with self.lock:  # copies: the callbacks go on appending
             rows = outputs.checkpoint_rows(self.core)
         outputs.write_checkpoint(self.core, self.config.out_dir, rows)
+
+    def _write_trajectory_locked(self) -> None:
+        """The tick-0 checkpoint (the lock held; one row, written once, in the callback that starts
+        the run): ``trajectory.npz`` exists before any agent hears of tick 0."""
+        outputs.write_checkpoint(self.core, self.config.out_dir, outputs.checkpoint_rows(self.core))
+        self.tick0_written = True

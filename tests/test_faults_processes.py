@@ -266,6 +266,51 @@ def test_sigterm_on_coordinator_or_agent_exits_143_and_keeps_the_outputs(tmp_pat
     assert_prefix_of_reference(spec, out, s["ticks"])
 
 
+def test_tick0_checkpoint_is_on_disk_before_the_first_truth(tmp_path: Path) -> None:
+    """The coordinator is SIGKILLed from the callback that receives its first truth (tick 0),
+    microseconds after it was put: ``trajectory.npz`` must already hold tick 0, and whatever it
+    holds must be exactly the reference's first rows. A checkpoint that came only after tick 0 (or
+    after the first 2 s) would not be there."""
+    import zenoh
+
+    from transport.keys import KeySpace
+    from transport.session import client_options, open_session
+
+    spec = write_spec(tmp_path, "rectangle_2d", ticks=LONG)
+    out = tmp_path / "out"
+    run_id = new_run_id("tick0")
+    with router() as endpoint:
+        common = ["--connect", endpoint, "--run-id", run_id, "--no-record"]
+        coordinator = subprocess.Popen(formation("coordinator", str(spec), "--out", str(out), "--quiet", *common),
+                                       stderr=subprocess.PIPE, text=True)
+        session = open_session(client_options([endpoint], None))
+        killed: list[float] = []
+
+        def on_truth(_sample: zenoh.Sample) -> None:
+            if not killed:
+                os.kill(coordinator.pid, signal.SIGKILL)
+                killed.append(time.monotonic())
+
+        session.declare_subscriber(KeySpace(run_id).truth(1), on_truth)
+        agents = [subprocess.Popen(formation("agent", str(spec), "--id", str(i), *common),
+                                   stderr=subprocess.PIPE, text=True) for i in (1, 2, 3, 4)]
+        try:
+            coordinator.communicate(timeout=120)  # (bounds only a run that never starts)
+        finally:
+            session.close()  # type: ignore[no-untyped-call]
+            for proc in [*agents, coordinator]:
+                stop(proc)
+                if proc.stderr:
+                    proc.stderr.close()
+    assert killed, "no truth seen"
+    assert coordinator.returncode == -signal.SIGKILL
+    t, p, _ = trajectory(out)
+    assert p.shape[0] >= 1
+    ref = reference(spec)
+    np.testing.assert_array_equal(p, ref.p[: p.shape[0]])  # bit for bit (the reference's contract)
+    np.testing.assert_array_equal(t, ref.t[: t.shape[0]])
+
+
 def test_freeze_policy_keeps_going_with_the_lost_agent_frozen(tmp_path: Path) -> None:
     spec = write_spec(tmp_path, "rectangle_2d", ticks=600, run={"on_agent_loss": "freeze"})
     out = tmp_path / "out"
