@@ -41,10 +41,13 @@ def cmd_agent(args: argparse.Namespace) -> int:
     if args.agent_id not in spec.ids:
         known = ", ".join(map(str, spec.ids[:12])) + (", ..." if len(spec.ids) > 12 else "")
         raise UsageError(f"--id: agent {args.agent_id} is not in {args.spec} (ids: {known})")
-    from agents.process import AgentConfig, AgentProcess
+    import os
+
+    from agents.process import DROP_SAMPLES_ENV, AgentConfig, AgentProcess, dropped_samples
     from transport.session import open_session
 
+    drops = dropped_samples(args.agent_id, os.environ.get(DROP_SAMPLES_ENV, ""))
     config = AgentConfig(agent_id=args.agent_id, keys=keys, wait_coordinator_s=args.wait_coordinator,
-                         telemetry=not args.no_record)
+                         telemetry=not args.no_record, drop_samples=drops)
     with open_session(options) as session:  # (closed whatever happens)
         return AgentProcess(analysis.model, config, session).run()

@@ -10,6 +10,7 @@ neighbour declares its subscriptions before its queryable, so it then hears this
 
 from __future__ import annotations
 
+import contextlib
 import gc
 import signal
 import sys
@@ -35,6 +36,28 @@ if TYPE_CHECKING:
 HOUSEKEEPING_S = 0.1
 #: Timeout of one discovery ping or recovery query (s).
 QUERY_TIMEOUT_S = 1.0
+#: Fault injection (tests, docs/failure-modes.md): comma-separated ``AGENT:NEIGHBOUR:TICK`` entries;
+#: agent AGENT ignores the *subscribed* sample of NEIGHBOUR's tick TICK, as if the network had
+#: lost it, so it must come back by a recovery query (lockstep). Inherited by ``formation run``'s
+#: children like any environment variable.
+DROP_SAMPLES_ENV = "FORMATION_DROP_SAMPLES"
+
+
+def dropped_samples(agent_id: int, value: str) -> frozenset[tuple[int, int]]:
+    """The ``(neighbour, tick)`` pairs that :data:`DROP_SAMPLES_ENV` = ``value`` drops for agent
+    ``agent_id``; :class:`UsageError` naming the variable and the entry when malformed."""
+    from formation.errors import UsageError
+
+    drops = set()
+    for entry in filter(None, (e.strip() for e in value.split(","))):
+        parts = entry.split(":")
+        if len(parts) != 3 or not all(x.isdigit() for x in parts):
+            raise UsageError(f"{DROP_SAMPLES_ENV}: expected AGENT:NEIGHBOUR:TICK entries (integers) separated "
+                             f"by commas, got {entry!r}")
+        agent, neighbour, tick = map(int, parts)
+        if agent == agent_id:
+            drops.add((neighbour, tick))
+    return frozenset(drops)
 
 
 @dataclass(frozen=True)
@@ -45,6 +68,7 @@ class AgentConfig:
     keys: KeySpace
     wait_coordinator_s: float = 60.0
     telemetry: bool = True
+    drop_samples: frozenset[tuple[int, int]] = frozenset()  # (neighbour, tick): see DROP_SAMPLES_ENV
 
 
 class AgentProcess:
@@ -54,6 +78,7 @@ class AgentProcess:
         self.session = session
         self.keys = config.keys
         self.id = config.agent_id
+        self.drops = config.drop_samples
         offset = time.time() - time.perf_counter()
         k = len(model.neighbourhood(self.id).ids)
         telemetry = TelemetryBuffer(self.id, k, model.d, offset) if config.telemetry else None
@@ -104,6 +129,18 @@ class AgentProcess:
             if outputs:
                 self._dispatch(outputs)
 
+    def _on_position_dropping(self, slot: int, sample: zenoh.Sample) -> None:
+        """:meth:`_on_position` that ignores the samples of :attr:`drops` (fault injection)."""
+        from protocol import codec
+
+        data = sample.payload.to_bytes()
+        with contextlib.suppress(codec.MessageError):
+            msg = codec.decode_position(data, self.core.d, self.core.neighbour_ids[slot],
+                                        self.core.exchange_lengths[slot])
+            if (msg.agent, msg.tick) in self.drops:
+                return
+        self._on_position(slot, sample)
+
     def _recovered(self, slot: int, reply: zenoh.Reply) -> None:
         if reply.ok is not None:
             self._feed(self.core.on_position, slot, reply.ok.payload.to_bytes(), True)
@@ -135,7 +172,8 @@ class AgentProcess:
                      "telemetry": s.declare_publisher(keys.telemetry(i), congestion_control=block)}
         self.queriers = [s.declare_querier(keys.position(j), timeout=QUERY_TIMEOUT_S) for j in core.neighbour_ids]
         for slot, j in enumerate(core.neighbour_ids):  # subscriptions before the queryable (see the docstring)
-            s.declare_subscriber(keys.position(j), partial(self._on_position, slot))
+            on_position = self._on_position_dropping if self.drops else self._on_position
+            s.declare_subscriber(keys.position(j), partial(on_position, slot))
         s.declare_subscriber(keys.truth(i), self._on_truth)
         s.declare_subscriber(keys.control, lambda sample: self._feed(core.on_control, sample.payload.to_bytes()))
         s.declare_queryable(keys.position(i), self._on_query)

@@ -170,6 +170,7 @@ def run_summary(core: CoordinatorCore, analysis: Analysis, run_id: str, wall: fl
         "truth_resends": c.resends,
         "ignored_messages": c.ignored,
         "query_retries": per_agent(lambda r: r.stats.get("retries")),  # recovery queries (lockstep)
+        "recovered_samples": per_agent(lambda r: r.stats.get("recovered")),  # neighbours' samples they brought back
         "profile_us_per_tick": {"coordinator": profile},
         "recording": recording_table(core),
         "recording_parts": [],  # (one recorder writes recording.rrd: there are no per-process parts to merge)

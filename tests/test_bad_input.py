@@ -143,3 +143,17 @@ def test_pieces_refuse_an_ill_posed_spec_before_looking_for_a_router(
     assert proc.stdout == ""
     assert re.fullmatch(rf"formation: error: {re.escape(str(spec))}: {re.escape(field)}: [^\n]+\n", proc.stderr)
     assert not out.exists()
+
+
+@pytest.mark.parametrize("value", ["1:2", "1:2:x", "1:2:3:4", "a"])
+def test_a_malformed_sample_drop_list_is_a_usage_error(
+    value: str, cli: Callable[..., tuple[int, str, str]], monkeypatch: pytest.MonkeyPatch,
+    no_processes_or_sessions: None,
+) -> None:
+    """``FORMATION_DROP_SAMPLES`` (the agents' fault injection) is read before any session opens."""
+    from agents.process import DROP_SAMPLES_ENV
+
+    monkeypatch.setenv(DROP_SAMPLES_ENV, f"2:1:5, {value}")
+    assert cli("agent", str(ROOT / "specs" / "rectangle_2d.toml"), "--id", "1") == (
+        2, "", f"formation: error: {DROP_SAMPLES_ENV}: expected AGENT:NEIGHBOUR:TICK entries (integers) separated "
+               f"by commas, got {value!r}\n")

@@ -93,6 +93,30 @@ def test_noise_delay_loss_and_random_frames_equal_reference(tmp_path: Path) -> N
     assert sum(summary(out)["lost_readings"].values()) > 0  # loss really happened (and matched)
 
 
+def test_a_sample_lost_on_the_way_comes_back_by_query(tmp_path: Path) -> None:
+    """Agent 1 never hears agent 2's sample of tick 40 nor agent 3's of tick 41 by subscription
+    (``FORMATION_DROP_SAMPLES``, the agents' fault injection): each must ask the neighbour's
+    queryable for it (``query_retries``), get it (``recovered_samples``), and the run must still
+    equal the reference bit for bit. The other agents lose nothing and ask for nothing."""
+    import os
+
+    from agents.process import DROP_SAMPLES_ENV
+
+    spec = write_spec(tmp_path, "rectangle_2d", ticks=120)
+    out = tmp_path / "out"
+    args = ["run", str(spec), "--out", str(out), "--no-record", "--quiet", "--run-id", new_run_id("drop"),
+            "--port", str(free_port(within=PORT_RANGE))]
+    done = subprocess.run(formation(*args), capture_output=True, text=True, timeout=120, check=False,
+                          env={**os.environ, DROP_SAMPLES_ENV: "1:2:40,1:3:41"})
+    assert done.returncode == 0, done.stderr
+    assert_matches_reference(spec, out)
+    s = summary(out)
+    assert s["query_retries"]["1"] >= 2  # one per lost sample at least (a retry if a reply is late)
+    assert s["recovered_samples"]["1"] == 2
+    assert {i: s["query_retries"][i] for i in ("2", "3", "4")} == {"2": 0, "3": 0, "4": 0}
+    assert {i: s["recovered_samples"][i] for i in ("2", "3", "4")} == {"2": 0, "3": 0, "4": 0}
+
+
 def test_two_runs_share_a_router_without_mixing(tmp_path: Path) -> None:
     """The tetrahedron (3-D) and a rectangle run at the same time on one router, by run id."""
     tetra = write_spec(tmp_path, "tetrahedron_3d", ticks=250, name="tetra")
