@@ -222,7 +222,7 @@ def test_lockstep_across_namespaces_equals_the_reference(testbed: None, cluster:
     assert sim.returncode == 0, sim.stderr
     a, b = np.load(out / "trajectory.npz"), np.load(ref / "trajectory.npz")
     assert a["p"].shape == b["p"].shape == (151, 4, 2)
-    assert float(np.max(np.abs(a["p"] - b["p"]))) <= 1e-9
+    np.testing.assert_array_equal(a["p"], b["p"])  # bit for bit, as on one host
     assert summary["lost_readings"] == json.loads((ref / "summary.json").read_text())["lost_readings"]
 
 

@@ -51,8 +51,11 @@ def test_every_model_reaches_the_single_integrators_target_at_the_predicted_rate
     if model == "double-integrator":  # no limits: the commands still sum to zero, so the centroid stays (Lemma 1)
         np.testing.assert_allclose(final, target, rtol=0, atol=tol)
     assert summary["measured_rate"] == pytest.approx(checked.rates.discrete, rel=0.05)
-    assert summary["predicted_rate_discrete"] == checked.rates.discrete
     lam = single.rates.eigenvalues[single.rates.trivial:]
+    # the predicted sampled rate, independently: -ln(rho)/dt with rho the spectral radius of one
+    # period's map per non-trivial mode, built here from the discrete-time semantics
+    rate = -math.log(sampled_radius(spec, model, lam)) / spec.run.dt
+    assert summary["predicted_rate_discrete"] == pytest.approx(rate, rel=1e-9)
     if model == "unicycle":  # the projected points are single integrators to first order
         assert checked.rates.discrete == single.rates.discrete
     else:
@@ -60,6 +63,26 @@ def test_every_model_reaches_the_single_integrators_target_at_the_predicted_rate
         assert checked.rates.continuous == pytest.approx(min(continuous_rate(float(x), float(k)) for x in lam),
                                                          rel=1e-12)
         assert checked.rates.continuous != pytest.approx(single.rates.continuous, rel=1e-3)
+
+
+def sampled_radius(spec: FormationSpec, model: str, lam: np.ndarray[Any, Any]) -> float:
+    """Spectral radius of one period of the linearised loop on the non-trivial modes ``lam`` of F:
+    the single integrator (and the unicycle's projected points, to first order) ``x' = x - dt lam x``;
+    the double integrator ``a = k_v (w - v)``, ``w = -lam x``, ``x' = x + dt v + dt^2/2 a``,
+    ``v' = v + dt a`` (its map's columns are the images of (1, 0) and (0, 1)), plus the velocity
+    loop's own mode ``1 - dt k_v`` of the trivial motions."""
+    dt = spec.run.dt
+    if model != "double-integrator":
+        return max(abs(1.0 - dt * float(x)) for x in lam)
+    k = float(spec.robot.values["tracking_gain"])
+
+    def step(x: float, v: float, mode: float) -> tuple[float, float]:
+        a = k * (-mode * x - v)
+        return x + dt * v + 0.5 * dt * dt * a, v + dt * a
+
+    radii = [float(np.max(np.abs(np.linalg.eigvals(np.array([step(1.0, 0.0, float(x)), step(0.0, 1.0, float(x))]).T))))
+             for x in lam]
+    return max(abs(1.0 - dt * k), *radii)
 
 
 def test_the_double_integrators_modes_are_the_roots_of_its_characteristic_polynomial() -> None:

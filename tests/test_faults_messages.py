@@ -153,7 +153,7 @@ def test_malformed_messages_are_dropped_counted_and_change_nothing(tmp_path: Pat
     assert doc["status"] == "interrupted"
     _, p, _ = trajectory(out)
     assert p.shape[0] == doc["ticks"] + 1
-    assert float(np.max(np.abs(p - reference(spec).p[: p.shape[0]]))) < 1e-9  # the run's result is unchanged
+    np.testing.assert_array_equal(p, reference(spec).p[: p.shape[0]])  # the run's result is unchanged, bit for bit
     rejected = doc["rejected_messages"]
     n_control, n_position = len(controls), len(positions)  # agent 3's neighbours are 1, 2 and 4
     assert rejected == {

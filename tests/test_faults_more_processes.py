@@ -94,7 +94,7 @@ def test_sigkilled_agent_in_a_recorded_run_leaves_a_valid_recording(tmp_path: Pa
     s = summary(out)
     _, p, _ = trajectory(out)
     assert p.shape[0] == s["ticks"] + 1
-    assert float(np.max(np.abs(p - reference(spec).p[: s["ticks"] + 1]))) < 1e-9
+    np.testing.assert_array_equal(p, reference(spec).p[: s["ticks"] + 1])  # bit for bit
 
 
 def test_sigkilled_coordinator_under_run_stops_everything_with_a_message(tmp_path: Path) -> None:
@@ -155,7 +155,7 @@ def test_frozen_agent_with_freeze_policy_completes_and_is_cleaned_up(tmp_path: P
     _, p, ids = trajectory(out)
     row = list(ids).index(4)
     assert np.all(p[k:, row] == p[k, row])
-    assert float(np.max(np.abs(p[: k + 1] - reference(spec).p[: k + 1]))) < 1e-9  # exact up to the loss
+    np.testing.assert_array_equal(p[: k + 1], reference(spec).p[: k + 1])  # bit for bit up to the loss
     # and after it, the reference with agent 4 frozen from k (its neighbours hold their last reading)
     print(f"lost at tick {k}; neighbours silent from {assert_equals_frozen_reference(spec, out, 4)}")
     assert time.monotonic() - stopped_at < 60  # a lost frozen agent does not hold the run: 900 ticks take ~3 s

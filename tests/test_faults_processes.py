@@ -49,8 +49,8 @@ def assert_prefix_of_reference(spec: Path, out: Path, ticks: int) -> None:
     t, p, _ = trajectory(out)
     assert p.shape[0] == ticks + 1
     ref = reference(spec)
-    assert float(np.max(np.abs(p - ref.p[: ticks + 1]))) < 1e-9
-    np.testing.assert_allclose(t, ref.t[: ticks + 1], rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(p, ref.p[: ticks + 1])  # bit for bit (tests/test_distributed_lockstep.py)
+    np.testing.assert_array_equal(t, ref.t[: ticks + 1])
 
 
 def test_sigkilled_agent_aborts_with_exit_3_naming_agent_and_tick(tmp_path: Path) -> None:

@@ -246,7 +246,7 @@ def test_thousands_of_hostile_messages_are_counted_and_change_nothing(tmp_path: 
     _, p, _ = trajectory(out)
     ref = simulate(compile_model(load_spec(spec)), ticks=doc["ticks"])  # the reference, as far as the run got
     assert p.shape == ref.p.shape
-    assert float(np.max(np.abs(p - ref.p))) < 1e-9  # the run's result is unchanged
+    np.testing.assert_array_equal(p, ref.p)  # the run's result is unchanged, bit for bit
     print(f"flood {flood_s:.2f} s, ended at tick {at}, interrupted at {doc['ticks']}, rejected {dict(expected)}")
     assert doc["rejected_messages"] == {"coordinator": expected["coordinator"],
                                       **{f"agent-{i}": expected[f"agent-{i}"] for i in IDS}}

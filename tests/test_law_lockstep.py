@@ -161,3 +161,32 @@ def test_a_users_law_in_a_file_outside_the_project_runs_with_simulate_and_run(tm
     for out in ("sim", "run"):
         assert (tmp_path / out / "laws" / "pull.py").read_text() == (work / "laws" / "pull.py").read_text()
         assert cli("check", f"{out}/spec.toml").returncode == 0
+
+
+def test_a_law_by_dotted_path_runs_with_simulate_and_run(tmp_path: Path) -> None:
+    """``tests.laws_for_tests:HalfDisplacement`` (importable from the working directory, as every
+    process of the run is started there): ``formation simulate`` and ``formation run`` give the
+    same trajectory, and it is the shipped displacement law's at half the gain (0.5 is a power of
+    two, so halving the command or the gain gives the same floats)."""
+    from tests.conftest import ROOT
+
+    spec = law_spec(tmp_path, "dotted", "rectangle_2d", "tests.laws_for_tests:HalfDisplacement", 300)
+    half = law_spec(tmp_path, "half", "rectangle_2d", "displacement", 300)
+    doc = spec_dict("rectangle_2d")
+    doc["control"] = {"law": "displacement", "shape_gain": 0.5}
+    doc["run"]["duration"] = 300 * doc["run"]["dt"]
+    half.write_text(dumps(doc))
+
+    def cli(*args: str) -> subprocess.CompletedProcess[str]:
+        return subprocess.run(formation(*args), cwd=ROOT, capture_output=True, text=True, timeout=180, check=False)
+
+    done = cli("simulate", str(spec), "--out", str(tmp_path / "sim"), "--no-record", "--quiet")
+    assert done.returncode == 0, done.stderr
+    done = cli("run", str(spec), "--out", str(tmp_path / "run"), "--no-record", "--quiet",
+               "--port", str(free_port(within=PORTS)))
+    assert done.returncode == 0, done.stderr
+    assert cli("simulate", str(half), "--out", str(tmp_path / "half"), "--no-record", "--quiet").returncode == 0
+    p_sim, p_run, p_half = (trajectory(tmp_path / out)[1] for out in ("sim", "run", "half"))
+    np.testing.assert_array_equal(p_run, p_sim)
+    np.testing.assert_array_equal(p_sim, p_half)
+    assert float(np.max(np.abs(p_sim[-1] - p_sim[0]))) > 0.05  # the agents did move

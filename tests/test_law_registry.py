@@ -113,10 +113,16 @@ def test_a_law_in_a_file_is_taken_relative_to_the_spec(tmp_path: Path, write_spe
     assert "broken.py:2)" in str(info.value)
 
 
-def test_dotted_paths_and_registered_laws(tmp_path: Path) -> None:
+def test_dotted_paths_and_registered_laws(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """(The registration is undone afterwards: the registry is global, and a law left in it would
+    show in every later test's ``formation laws``.)"""
     spec = parse_spec(with_control("rectangle_2d", law="tests.laws_for_tests:HalfDisplacement"))
     assert isinstance(spec.law, HalfDisplacement)
-    register_law("half-displacement-test", HalfDisplacement, override=True)
+    before = LAWS.ids()
+    monkeypatch.setattr(LAWS, "_entries", dict(LAWS._entries))
+    monkeypatch.setattr(LAWS, "_classes", dict(LAWS._classes))
+    assert "half-displacement-test" not in before
+    register_law("half-displacement-test", HalfDisplacement)
     assert "half-displacement-test" in LAWS.ids()
     assert isinstance(parse_spec(with_control("rectangle_2d", law="half-displacement-test")).law, HalfDisplacement)
     with pytest.raises(ValueError, match="already registered"):

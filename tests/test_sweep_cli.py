@@ -219,7 +219,7 @@ def test_zenoh_backend_gives_the_reference_rows(tmp_path: Path) -> None:
     assert rows.keys() == ref.keys()
     for key, row in rows.items():
         for column in ("rms_distance_error", "max_distance_error", "orientation_error_deg", "drift_speed"):
-            assert float(row[column]) == pytest.approx(float(ref[key][column]), rel=1e-9, abs=1e-12), (key, column)
+            assert row[column] == ref[key][column], (key, column)  # the same trajectory: the same floats
         assert row["converged"] == ref[key]["converged"]
     assert not (out / "zenoh-runs").exists()  # finished runs are cleaned up
     assert mentioning(str(out)) == []
