@@ -10,7 +10,7 @@ Runs ``formation run SPEC --mode realtime`` (recording on, as a user runs it, un
 dt = 0.01 s, for ``--minutes`` of simulated (= wall-clock) time. Every ``--every`` seconds it
 reads the resident memory (``VmRSS`` of ``/proc/<pid>/status``) of every process of the run: the
 router, the coordinator, the recorder and each agent. The run's time starts at its first
-``trajectory.npz`` checkpoint (written after tick 0).
+``trajectory.npz`` (tick 0, written before the run starts).
 
 At the end it prints, per kind of process, the RSS after the warm-up (the first ``--warmup-s``,
 default 10 % of the run, at most 60 s), the RSS at the end (the last sample before the last tick)
@@ -19,22 +19,21 @@ fitted to the samples after the warm-up (MB per hour), then whether an agent was
 summary's ``status`` and ``lost_agents``) and the real-time figures of ``summary.json``: the
 stale-command and lost-reading fractions and the reading-age percentiles.
 
-Exit code: 0 if every process grew by less than ``--limit-mb`` (5 MB) and the run completed with
-no agent lost, 1 otherwise (so the script is a check), 2 for bad usage, 130 on Ctrl-C. Whatever
+Exit code: 0 if every process grew by less than ``--limit-mb`` (5 MB; the recorder
+``--recorder-limit-mb``, 30 MB) and the run completed with no agent lost (and its recording
+complete), 1 otherwise (so the script is a check), 2 for bad usage, 130 on Ctrl-C. Whatever
 happens (the end, a failure, Ctrl-C or SIGTERM of this script) the run's processes are stopped
 and checked to be gone: the run gets a SIGTERM (it stops in order, as on Ctrl-C), then SIGKILL after a
 grace period, and any process of it still there is killed; a SIGKILL of this script reaches the
 run through ``PR_SET_PDEATHSIG``.
 
-What a process keeps by design grows too: the coordinator holds the whole trajectory in memory
-(``ticks x (n d + 1)`` float64, 29 MB for 10 agents and 30 minutes), and the agents and the
-coordinator keep at most ``MAX_SAMPLES`` timing samples of each statistic, a uniform sample of
-the whole run (``protocol/samples.py``: at most 0.8 MB each, 2.4 MB for an agent). The table
-prints the trajectory's share of the coordinator's growth beside it, and the check counts the
-growth beyond it. The recorder's growth is reported, not checked: it is inside the Rerun SDK
-(0.41), which keeps memory for the rows it wrote to the file and does not return it (the open
-upstream issue rerun-io/rerun#12623; a minimal script with one ``RecordingStream.save()`` and
-``send_columns`` reproduces it).
+What a process keeps by design: the coordinator appends its trajectory to ``trajectory.stream``
+every 0.25 s and holds only those rows (a bounded buffer), so its whole growth is checked; the
+agents and the coordinator keep at most ``MAX_SAMPLES`` timing samples of each statistic, a
+uniform sample of the whole run (``protocol/samples.py``: at most 0.8 MB each, 2.4 MB for an
+agent). The recorder is checked against ``--recorder-limit-mb`` (30 MB): its growth is inside the
+Rerun SDK, which keeps memory for the rows it wrote to the file (the open upstream issue
+rerun-io/rerun#12623). With recording on, the run must end with its recording ``complete``.
 ``--strict`` checks the whole growth of every process.
 """
 
@@ -186,12 +185,12 @@ def soak(spec: Path, out: Path, record: bool, every: float, duration: float, ver
             "interrupted": interrupted, "started": t0 is not None}
 
 
-#: Why the recorder's growth is reported but not checked (without --strict).
+#: Why the recorder has a limit of its own (without --strict).
 RECORDER_UPSTREAM = "the Rerun SDK's memory grows with the rows it writes, rerun-io/rerun#12623"
 
 
 def report(result: dict[str, Any], duration: float, warmup: float, n: int, limit: float,
-           strict: bool = False) -> tuple[dict[str, Any], bool]:
+           strict: bool = False, recorder_limit: float = 30.0, record: bool = True) -> tuple[dict[str, Any], bool]:
     """The table (printed) and its JSON; whether the soak passed."""
     series: dict[str, Series] = result["series"]
     end = max((s.samples[-1][0] for s in series.values() if s.samples), default=0.0)
@@ -225,18 +224,15 @@ def report(result: dict[str, Any], duration: float, warmup: float, n: int, limit
         kinds[kind] = {"count": len(names), "start_mb_median": start, "end_mb_median": stop,
                        "growth_mb_max": growth, "worst": worst, "slope_mb_per_h_of_worst": slope}
         note = worst if kind == "agent" else ""
-        checked = growth
+        checked, allowed = growth, limit
         if kind == "coordinator":
-            ticks = (rows[worst]["end_s"] - rows[worst]["start_s"]) / DT
-            trajectory_mb = ticks * (n * 2 + 1) * 8 / 2**20
-            kinds[kind]["trajectory_mb"] = trajectory_mb
-            checked = growth if strict else growth - trajectory_mb
-            note = f"(of which the trajectory's rows of those ticks, its output: {trajectory_mb:.1f} MB)"
+            note = "(the trajectory streams to disk: a bounded buffer)"
         if kind == "recorder" and not strict:
-            checked = 0.0
-            note = f"(not checked: {RECORDER_UPSTREAM})"
+            allowed = recorder_limit
+            note = f"(limit {recorder_limit:g} MB: {RECORDER_UPSTREAM})"
         kinds[kind]["checked_growth_mb"] = checked
-        ok &= checked < limit
+        kinds[kind]["limit_mb"] = allowed
+        ok &= checked < allowed
         slope_text = f"{slope:8.2f}" if slope is not None else f"{'-':>8}"
         print(f"{kind:<12} {len(names):>5} {start:8.1f} {stop:8.1f} {growth:8.2f} {slope_text}   {note}")
     s = result["summary"]
@@ -254,6 +250,8 @@ def report(result: dict[str, Any], duration: float, warmup: float, n: int, limit
                   "recording": (s.get("recording") or {}).get("status"),
                   "recorder_rss_mb": (s.get("recording") or {}).get("recorder_rss_mb")}
     ok &= s.get("status") == "completed" and not lost
+    if record:
+        ok &= doc["run"]["recording"] == "complete"
     print(f"\nrun: status {s.get('status')}, {s.get('ticks')} ticks, lost agents: {lost or 'none'}, "
           f"recording {doc['run']['recording']}")
     if timing:
@@ -276,10 +274,10 @@ def main() -> int:
     parser.add_argument("--warmup-s", type=float, default=None,
                         help="seconds of the run before the start sample (default: 10 %% of the run, at most 60)")
     parser.add_argument("--limit-mb", type=float, default=5.0, help="largest growth of a process that passes")
+    parser.add_argument("--recorder-limit-mb", type=float, default=30.0,
+                        help="largest growth of the recorder that passes (default 30: rerun-io/rerun#12623)")
     parser.add_argument("--strict", action="store_true",
-                        help="check the whole growth of every process (by default the coordinator's trajectory "
-                             "rows, its output, are not counted, and the recorder is reported but not checked: "
-                             "rerun-io/rerun#12623)")
+                        help="check the recorder against --limit-mb too")
     parser.add_argument("--json", metavar="FILE", help="also write the results (with every sample) to FILE")
     parser.add_argument("--verbose", action="store_true", help="a line per sample")
     args = parser.parse_args()
@@ -298,7 +296,8 @@ def main() -> int:
         print(f"soak: {args.agents} agents, real time at dt = {DT} s for {duration:.0f} s, recording "
               f"{'off' if args.no_record else 'on'}, RSS every {args.every:g} s", flush=True)
         result = soak(spec, tmp / "out", not args.no_record, args.every, duration, args.verbose)
-    doc, ok = report(result, duration, warmup, args.agents, args.limit_mb, args.strict)
+    doc, ok = report(result, duration, warmup, args.agents, args.limit_mb, args.strict, args.recorder_limit_mb,
+                     not args.no_record)
     doc.update({"agents": args.agents, "minutes": args.minutes, "record": not args.no_record, "every_s": args.every,
                 "warmup_s": warmup, "limit_mb": args.limit_mb, "passed": ok,
                 "series": {name: s.samples for name, s in result["series"].items()},

@@ -187,7 +187,12 @@ def cmd_run(args: argparse.Namespace) -> int:
         live_url=live_url, secure=args.secure, tls=tls,
         neighbours=run_neighbours(_analysis.model) if args.secure else {},
     )
-    code = launcher.run()
+    from formation.trajectory_stream import salvage
+
+    try:
+        code = launcher.run()
+    finally:  # every child is gone: a coordinator that did not finish (killed, or stopped) left
+        salvage(out)  # trajectory.stream, whose rows (at most FLUSH_S behind) become trajectory.npz
     if record:
         from recording.verify import salvage_if_unfinished
 

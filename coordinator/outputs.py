@@ -1,17 +1,19 @@
-"""What the coordinator writes: ``trajectory.npz`` checkpoints during the run, and the end.
+"""What the coordinator writes: the trajectory as the run goes, and the end.
 
-``trajectory.npz`` is written by :func:`write_checkpoint` (the kept states so far, and the current
-one when the run stopped between kept ticks): during the run by a :class:`CheckpointWriter`
-thread, so the main thread, which keeps the real-time integration instants, never waits for a
-file whose size grows with the run; at the end once more. ``summary.json`` and the exit code:
-:func:`finish`.
+The kept rows go to ``trajectory.stream`` (:mod:`formation.trajectory_stream`, append-only) every
+:data:`FLUSH_S` through a :class:`TrajectoryWriter`, so the coordinator holds a bounded buffer of
+rows whatever the run's length, and a crash keeps everything up to the last append (a SIGKILL
+loses well under 0.5 s of the run). Tick 0 is written before its truths are put, also as
+``trajectory.npz``, so that file exists from the start. At the end the stream becomes
+``trajectory.npz`` (the same file as ever) in bounded memory and is removed; after a crash
+:func:`formation.trajectory_stream.salvage` does that (``formation run``, ``formation view`` and
+``formation plot`` call it). ``summary.json`` and the exit code: :func:`finish`.
 """
 
 from __future__ import annotations
 
 import os
 import sys
-import threading
 from pathlib import Path
 from typing import Any
 
@@ -21,62 +23,58 @@ from coordinator.summary import run_summary
 from formation.analysis import Analysis
 from formation.errors import AgentLostError, RunError
 from formation.metrics import distance_errors
-from formation.outputs import write_summary, write_trajectory
+from formation.outputs import TRAJECTORY, write_summary, write_trajectory
+from formation.trajectory_stream import STREAM, StreamWriter, to_npz
 from protocol.coordinator import CoordinatorCore
 
-
-def checkpoint_rows(core: CoordinatorCore) -> tuple[Any, ...]:
-    """What :func:`write_checkpoint` writes (take it under the shell's lock: the callbacks go on
-    appending): times (m,) s, positions (m, n, d) m, states (m, n, S), views of rows that never
-    change again (no copy), and the current tick, position and state."""
-    t, p, s = core.trajectory.views()
-    return t, p, s, core.k, core.p, core.s
+#: Seconds between appends of the kept rows to ``trajectory.stream`` during a run.
+FLUSH_S = 0.25
 
 
-def write_checkpoint(core: CoordinatorCore, out_dir: Path, rows: tuple[Any, ...]) -> None:
-    """``out_dir/trajectory.npz`` from :func:`checkpoint_rows` (atomically: a reader sees the
-    previous checkpoint or this one)."""
-    t, traj, state, k, p, s = rows
-    if t[-1] != k * core.dt:  # stopped between kept ticks: keep the current state too
-        t = np.append(t, k * core.dt)
-        traj = np.concatenate([traj, np.array(p)[None]], axis=0)
-        state = np.concatenate([state, np.array(s).reshape(1, core.n, -1)], axis=0)
-    write_trajectory(out_dir, t, traj, core.model.ids, core.spec.robot.state_outputs(state))
-
-
-class CheckpointWriter:
-    """A thread that writes the latest :meth:`submit`-ted checkpoint (an older one not yet written
-    is skipped); :meth:`close` waits for the one in progress."""
+class TrajectoryWriter:
+    """The run's trajectory on disk: :meth:`tick0` (the callback that starts the run, the
+    shell's lock held), :meth:`flush` (the main thread, every :data:`FLUSH_S`), :meth:`finish`
+    (the end). Appends keep the rows' order: :meth:`flush` does nothing before :meth:`tick0`,
+    which appends under the lock the first rows it takes."""
 
     def __init__(self, core: CoordinatorCore, out_dir: Path) -> None:
         self.core, self.out_dir = core, out_dir
-        self._next: tuple[Any, ...] | None = None
-        self._closed = False
-        self._cond = threading.Condition()
-        self._thread = threading.Thread(target=self._loop, name="checkpoint", daemon=True)
-        self._thread.start()
+        self.stream: StreamWriter | None = None
 
-    def submit(self, rows: tuple[Any, ...]) -> None:
-        with self._cond:
-            self._next = rows
-            self._cond.notify()
+    def _state(self, s: Any) -> dict[str, Any]:
+        return self.core.spec.robot.state_outputs(s)
 
-    def _loop(self) -> None:
-        while True:
-            with self._cond:
-                while self._next is None and not self._closed:
-                    self._cond.wait()
-                rows, self._next = self._next, None
-            if rows is None:
+    def _append(self, t: Any, p: Any, s: Any) -> None:
+        assert self.stream is not None
+        self.stream.append({"t": t, "p": p, **self._state(s)})
+
+    def tick0(self) -> None:
+        """Tick 0 (and the rows before it): ``trajectory.stream`` created, and ``trajectory.npz``
+        written, before any truth is put. Call with the shell's lock held."""
+        core = self.core
+        t, p, s = core.trajectory.take()
+        shapes = {"t": (), "p": (core.n, core.d),
+                  **{k: v.shape[1:] for k, v in self._state(np.zeros((0, core.n, core.robot.width))).items()}}
+        self.stream = StreamWriter(self.out_dir / STREAM, core.model.ids, shapes)
+        self._append(t, p, s)
+        write_trajectory(self.out_dir, t, p, core.model.ids, self._state(s))
+
+    def flush(self, lock: Any) -> None:
+        """Append the rows kept since the last append (taken under ``lock``, the shell's)."""
+        with lock:
+            if self.stream is None:
                 return
-            write_checkpoint(self.core, self.out_dir, rows)
+            rows = self.core.trajectory.take()
+        self._append(*rows)
 
-    def close(self) -> None:
-        """Write what was submitted, and stop the thread."""
-        with self._cond:
-            self._closed = True
-            self._cond.notify()
-        self._thread.join()
+    def finish(self, lock: Any) -> None:
+        """The last rows appended, ``trajectory.npz`` written from the stream, the stream removed."""
+        if self.stream is None:
+            return
+        self.flush(lock)
+        self.stream.close()
+        to_npz(self.out_dir / STREAM, self.out_dir / TRAJECTORY)
+        (self.out_dir / STREAM).unlink(missing_ok=True)
 
 
 def finish(core: CoordinatorCore, analysis: Analysis, run_id: str, out_dir: Path, wall_s: float | None,
@@ -91,7 +89,10 @@ def finish(core: CoordinatorCore, analysis: Analysis, run_id: str, out_dir: Path
             print(f"formation: {core.stop.message}; no outputs written", file=sys.stderr)
             return core.stop.exit_code
         raise RunError(core.stop.message)
-    summary = run_summary(core, analysis, run_id, wall_s, profile, cpu_steal)
+    with np.load(out_dir / TRAJECTORY) as f:  # (read back: the coordinator keeps no trajectory)
+        t, p = f["t"], f["p"]
+    summary = run_summary(core, analysis, run_id, wall_s, profile, cpu_steal, trajectory=(t, p))
+    del t, p
     write_summary(out_dir, summary)
     if not quiet:
         from formation.commands import print_summary

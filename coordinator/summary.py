@@ -130,17 +130,20 @@ def recording_table(core: CoordinatorCore) -> dict[str, Any]:
 
 
 def run_summary(core: CoordinatorCore, analysis: Analysis, run_id: str, wall: float,
-                profile: dict[str, float], cpu_steal: float | None = None) -> dict[str, Any]:
+                profile: dict[str, float], cpu_steal: float | None = None,
+                trajectory: tuple[Any, Any] | None = None) -> dict[str, Any]:
     """``summary.json`` of a distributed run from the coordinator's state at the end.
 
     ``wall`` is the wall time of the tick loop (s); ``profile`` the coordinator's own timing
     (microseconds per tick, by name); ``cpu_steal`` the fraction (0..1) of the coordinator host's
     CPU time a hypervisor stole during the tick loop, None where it is not known (not Linux).
+    ``trajectory``: the run's ``t`` (m,) s and ``p`` (m, n, d) m (``trajectory.npz``; default: the
+    rows the core still holds, which is all of them when no shell took any).
     """
     a = analysis
     stop = core.stop
     summary = summarise(
-        core.model, a.target, *core.trajectory.arrays(), backend="zenoh",
+        core.model, a.target, *(trajectory or core.trajectory.arrays()), backend="zenoh",
         predicted_rate=a.rates.continuous, predicted_rate_discrete=a.rates.discrete, reflected=a.reflected,
         wall_time_s=wall, ticks=core.k,
     )

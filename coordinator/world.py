@@ -2,9 +2,9 @@
 
 Callbacks hand what arrives to the core under one lock and carry out what it returns at once (the
 last command of a lockstep tick puts the next truths). The main thread sleeps until the core's
-next deadline or a housekeeping period, draws the progress bar and writes the ``trajectory.npz``
-checkpoints (every :data:`CHECKPOINT_S`; the first, tick 0 alone, is written before tick 0's
-truths are put); :mod:`coordinator.outputs` the end.
+next deadline or a housekeeping period, draws the progress bar and appends the kept rows to
+``trajectory.stream`` (every :data:`coordinator.outputs.FLUSH_S`; tick 0 is written, also as
+``trajectory.npz``, before tick 0's truths are put); :mod:`coordinator.outputs` the end.
 """
 
 from __future__ import annotations
@@ -43,8 +43,6 @@ if TYPE_CHECKING:
     import zenoh
 
 
-#: Seconds between checkpoints of trajectory.npz during a run (the first, tick 0, precedes its truths).
-CHECKPOINT_S = 2.0
 #: The main thread looks at the time (progress, checkpoints, liveliness) at least this often (s).
 HOUSEKEEPING_S = 0.1
 
@@ -79,6 +77,7 @@ class CoordinatorProcess:
         self.report_of = {config.keys.report(i): i for i in self.core.ids}
         self.closed = False  # as AgentProcess.closed: run() is over, the session closes next
         self.tick0_written = False  # trajectory.npz holds tick 0 (written before its truths are put)
+        self.writer = outputs.TrajectoryWriter(self.core, config.out_dir)
 
     def _dispatch(self, outs: list[CoordinatorOutput]) -> None:
         """Carry out the core's outputs (called with the lock held); nothing once :attr:`closed`."""
@@ -87,7 +86,8 @@ class CoordinatorProcess:
         for out in outs:
             if type(out) is TruthOut:
                 if not self.tick0_written:  # before the first truth leaves: a crash from here on keeps tick 0
-                    self._write_trajectory_locked()
+                    self.writer.tick0()
+                    self.tick0_written = True
                 self.truth_pubs[out.row].put(out.payload)
             elif type(out) is ControlOut:
                 self.control_pub.put(out.payload)
@@ -162,39 +162,25 @@ class CoordinatorProcess:
     def _run(self) -> int:
         core, out = self.core, self.config.out_dir
         label = f"{core.mode} {core.spec.name} ({core.n} agents)"
-        writer = outputs.CheckpointWriter(core, out)
         with TickProgress(core.T, enabled=not self.config.quiet, label=label) as bar:
             t_start = cpu_start = None
             steal_start: steal.CpuTime | None = None
-            checkpoint_at = 0.0
+            flush_at = 0.0
             while core.phase != "done":
                 if self.turns.turn(lambda: core.phase == "done") and core.phase == "running":  # (a full turn)
                     if bar.enabled:
                         bar.update(core.k, outputs.worst_distance_error(core))
-                    if core.k and time.perf_counter() >= checkpoint_at:
-                        with self.lock:
-                            writer.submit(outputs.checkpoint_rows(core))
-                        checkpoint_at = time.perf_counter() + CHECKPOINT_S
+                    if time.perf_counter() >= flush_at:
+                        self.writer.flush(self.lock)
+                        flush_at = time.perf_counter() + outputs.FLUSH_S
                 if t_start is None and core.ran:
                     (out / SUMMARY).unlink(missing_ok=True)  # a stale summary of an earlier run
                     t_start, cpu_start, steal_start = time.perf_counter(), time.thread_time(), steal.cpu_time()
-        writer.close()
         if t_start is None or cpu_start is None:  # stopped before tick 0: nothing was produced
             return outputs.finish(core, self.analysis, self.keys.run_id, out, None, {}, self.config.quiet)
         wall = time.perf_counter() - t_start
         profile = {"cpu_main_thread": 1e6 * (time.thread_time() - cpu_start) / max(core.k, 1)}
         stolen = steal.stolen_since(steal_start)
-        self._write_trajectory()
+        self.writer.finish(self.lock)
         return outputs.finish(core, self.analysis, self.keys.run_id, out, wall, profile, self.config.quiet,
                               cpu_steal=stolen)
-
-    def _write_trajectory(self) -> None:
-        with self.lock:  # copies: the callbacks go on appending
-            rows = outputs.checkpoint_rows(self.core)
-        outputs.write_checkpoint(self.core, self.config.out_dir, rows)
-
-    def _write_trajectory_locked(self) -> None:
-        """The tick-0 checkpoint (the lock held; one row, written once, in the callback that starts
-        the run): ``trajectory.npz`` exists before any agent hears of tick 0."""
-        outputs.write_checkpoint(self.core, self.config.out_dir, outputs.checkpoint_rows(self.core))
-        self.tick0_written = True

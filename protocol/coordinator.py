@@ -126,23 +126,22 @@ class CoordinatorStats:
 
 
 class TrajectoryStore:
-    """The kept states of a run in preallocated arrays: ``t`` (m,) s, ``p`` (m, n, d) m and the
-    robot's state beyond position ``s`` (m, n, S; S = ``state``, 0 for the single integrator).
+    """The kept states of a run since they were last taken: times (s), positions (n, d) m and the
+    robot's state beyond position (n, S; S = ``state``, 0 for the single integrator).
 
     :meth:`append` (every kept tick, on the hot path) only keeps a reference to the tick's rows,
-    which the coordinator never changes afterwards (each tick's state is a new list); the rows
-    since the last copy go into the arrays when a checkpoint or the summary takes the rows so
-    far (:meth:`arrays`, :meth:`states`), so that cost is paid once per row, off the tick.
+    which the coordinator never changes afterwards (each tick's state is a new list). The shell
+    :meth:`take` s them every fraction of a second and appends them to ``trajectory.stream``
+    (:mod:`coordinator.outputs`), so the store holds a bounded number of rows whatever the run's
+    length. Without a shell taking them (the core's unit tests) every row stays:
+    :meth:`arrays` and :meth:`states` are the rows not taken yet.
     """
 
-    def __init__(self, rows: int, n: int, d: int, state: int = 0) -> None:
-        self.t = np.empty(rows)
-        self.p = np.empty((rows, n, d))
-        self.s = np.empty((rows, n, state))
+    def __init__(self, n: int, d: int, state: int = 0) -> None:
+        self.n, self.d, self.width = n, d, state
         self.stateful = state > 0
-        self.count = 0
+        self.count = 0  # rows appended since the start (taken or not)
         self.last_t = math.nan
-        self._filled = 0  # rows already in the arrays
         self._pending: list[tuple[float, Sequence[Sequence[float]], Sequence[Sequence[float]]]] = []
 
     def append(self, t: float, p: Sequence[Sequence[float]], s: Sequence[Sequence[float]] = ()) -> None:
@@ -150,32 +149,29 @@ class TrajectoryStore:
         self.last_t = t
         self.count += 1
 
-    def _fill(self) -> None:
-        pending, a = self._pending, self._filled
-        if pending:
-            b = a + len(pending)
-            self.t[a:b] = [t for t, _, _ in pending]
-            self.p[a:b] = [p for _, p, _ in pending]
-            if self.stateful:
-                self.s[a:b] = [s for _, _, s in pending]
-            self._pending, self._filled = [], b
+    def take(self) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """The rows appended since the last take, as arrays ``t`` (m,), ``p`` (m, n, d), ``s``
+        (m, n, S); they are no longer held here."""
+        pending, self._pending = self._pending, []
+        return self._arrays(pending)
+
+    def _arrays(self, rows: list[tuple[float, Sequence[Sequence[float]], Sequence[Sequence[float]]]]
+                ) -> tuple[FloatArray, FloatArray, FloatArray]:
+        m = len(rows)
+        t = np.array([r[0] for r in rows], dtype=np.float64)
+        p = np.array([r[1] for r in rows], dtype=np.float64).reshape(m, self.n, self.d)
+        s = (np.array([r[2] for r in rows], dtype=np.float64).reshape(m, self.n, self.width) if self.stateful
+             else np.zeros((m, self.n, 0)))
+        return t, p, s
 
     def states(self) -> FloatArray:
-        """A copy of the state rows so far (m, n, S)."""
-        self._fill()
-        return self.s[: self.count].copy()
+        """The state rows not taken yet (m, n, S)."""
+        return self._arrays(self._pending)[2]
 
     def arrays(self) -> tuple[FloatArray, FloatArray]:
-        """Copies of the rows so far."""
-        self._fill()
-        return self.t[: self.count].copy(), self.p[: self.count].copy()
-
-    def views(self) -> tuple[FloatArray, FloatArray, FloatArray]:
-        """Views (no copy) of ``t``, ``p`` and ``s`` up to the rows so far: those rows are never
-        written again (the arrays are allocated once), so another thread may read them."""
-        self._fill()
-        c = self.count
-        return self.t[:c], self.p[:c], self.s[:c]
+        """The rows not taken yet: ``t`` (m,) and ``p`` (m, n, d)."""
+        t, p, _ = self._arrays(self._pending)
+        return t, p
 
 
 _BELOW_LIMIT = math.nextafter(STATE_LIMIT, 0.0)  # |u| <= this: |u| < the limit
@@ -344,8 +340,7 @@ class CoordinatorCore:
         self.ran = False  # tick 0 started (there are outputs to write)
         self.startup_s = math.nan  # from the start to tick 0 (every agent, and an expected recorder, up)
         self.stop: Stop | None = None
-        self.trajectory = TrajectoryStore(self.T // stride + 3, self.n, self.d,  # (+ tick 0, the last, an early stop)
-                                          self.robot.width)
+        self.trajectory = TrajectoryStore(self.n, self.d, self.robot.width)
         self.trajectory.append(0.0, self.p, self.s)
         self.finish_until = math.inf
         self.control_resend_at = math.inf

@@ -113,6 +113,9 @@ def cmd_view(args: argparse.Namespace) -> int:
     from recording.viewer import run_native, serve_web
 
     salvage_if_unfinished(out, "formation view")
+    from formation.trajectory_stream import salvage
+
+    salvage(out)  # (a coordinator started by hand that died left trajectory.stream: now trajectory.npz)
 
     if not args.web:
         return run_native(rrd)

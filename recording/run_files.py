@@ -57,6 +57,9 @@ def find_spec(out: Path, summary: dict[str, Any], given: str | None) -> Path:
 def load_run(path: str, spec_path: str | None = None) -> Run:
     """Read a run directory into a :class:`Run` (one-line errors on bad input)."""
     out = run_dir(path)
+    from formation.trajectory_stream import salvage
+
+    salvage(out)  # a coordinator that died left trajectory.stream: its rows become trajectory.npz
     try:
         summary: dict[str, Any] = json.loads((out / SUMMARY).read_text())
     except FileNotFoundError:

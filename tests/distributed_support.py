@@ -125,21 +125,24 @@ def skip_convergence_if_stolen(summary: dict[str, Any]) -> None:
 
 
 def wait_checkpoint(out: Path, proc: subprocess.Popen[Any], ticks: int = 1, timeout: float = 60.0) -> int:
-    """Until the coordinator writing ``out`` has checkpointed ``trajectory.npz`` with at least
-    ``ticks`` ticks (stride 1); returns how many it holds. The first checkpoint follows tick 0,
-    later ones come every 2 s. Raises if ``proc`` (the run) exits first.
+    """Until the coordinator writing ``out`` has put at least ``ticks`` ticks (stride 1) on disk;
+    returns how many. During the run that is ``trajectory.stream`` (appended every 0.25 s; tick 0,
+    also as ``trajectory.npz``, before the run starts), after it ``trajectory.npz``. Raises if
+    ``proc`` (the run) exits first.
 
     An output file, not a protocol message, is the event: it stays what it is when the protocol
     changes. ``timeout`` only bounds a test whose run never starts.
     """
-    path = out / "trajectory.npz"
+    from formation.trajectory_stream import STREAM, count_rows
+
     deadline = time.monotonic() + timeout
     while True:
-        if path.exists():
-            with np.load(path) as f:
-                have = int(f["t"].shape[0]) - 1
-            if have >= ticks:
-                return have
+        have = count_rows(out / STREAM) - 1
+        if have < ticks and (out / "trajectory.npz").exists():
+            with contextlib.suppress(OSError, ValueError, KeyError), np.load(out / "trajectory.npz") as f:
+                have = max(have, int(f["t"].shape[0]) - 1)
+        if have >= ticks:
+            return have
         if proc.poll() is not None:
             raise RuntimeError(f"the run exited with {proc.returncode} before a checkpoint of {ticks} ticks")
         if time.monotonic() > deadline:

@@ -22,6 +22,8 @@ CASES = [
     ("realtime.py", ["--hogs", "0,-2"], "--hogs: expected comma-separated integers >= 0, got '0,-2'"),
     ("realtime.py", ["--agents", ""], "--agents: expected comma-separated integers >= 3, got ''"),
     ("tick_work.py", ["--agents", "2"], "--agents"),
+    ("crash_rows.py", ["--after", "0"], "--after: expected a number > 0, got 0"),
+    ("crash_rows.py", ["--repeat", "0"], "--repeat: expected an integer >= 1, got 0"),
 ]
 
 

@@ -234,14 +234,14 @@ def test_realtime_survives_a_link_outage_and_recovers(testbed: None, cluster: Cl
     out = tmp_path / "realtime"
     # a lease longer than the outage (plus TCP's retransmission back-off), as on a real network
     coordinator = start_run(cluster, spec, out, "fmtest-realtime", "realtime", lease_ms=10_000)
-    checkpoint = out / "trajectory.npz"
-    # the cut comes once the run is well under way: at the checkpoint after tick 0's (2 s later)
+    # the cut comes once the run is well under way: 100 ticks on disk (trajectory.stream)
     try:
         wait_checkpoint(out, coordinator.proc, ticks=100, timeout=60)  # 100 ticks of 0.01 s: 1 s
     except (RuntimeError, TimeoutError) as failure:
         raise AssertionError(cluster.tail()) from failure
-    with np.load(checkpoint) as f:
-        t_cut = float(f["t"][-1])
+    from formation.trajectory_stream import STREAM, read_stream
+
+    t_cut = float(read_stream(out / STREAM)["t"][-1])
     _, _, cut, _ = HOSTS[NS_B]
     ip("-n", NS_B, "link", "set", cut, "down")
     down_at = time.monotonic()

@@ -105,7 +105,7 @@ def test_sigkilled_coordinator_under_run_stops_everything_with_a_message(tmp_pat
         coordinator = find_child(run.pid, "coordinator")
         find_child(run.pid, "--id", "4")
         watcher.wait_tick(100)
-        wait_checkpoint(out, run)  # (written by a thread of the coordinator, soon after tick 0)
+        on_disk = wait_checkpoint(out, run, ticks=100)  # (appended to trajectory.stream every 0.25 s)
         kids = descendants(run.pid)
         killed_at = time.monotonic()
         kill_quietly(coordinator)
@@ -121,9 +121,11 @@ def test_sigkilled_coordinator_under_run_stops_everything_with_a_message(tmp_pat
     # the recorder closes its file when the coordinator is lost (or the run salvages it)
     assert recordings(out) == [out / "recording.rrd"]
     verify_recording(out / "recording.rrd")
-    # the last checkpoint (the first follows tick 0, then every 2 s) is a prefix of the reference
+    # what the coordinator had appended to trajectory.stream, made trajectory.npz by the launcher,
+    # is a prefix of the reference; it holds at least what was on disk before the kill
     t, p, _ = trajectory(out)
-    assert p.shape[0] >= 2  # ticks 0..K, K >= 1
+    assert p.shape[0] >= on_disk + 1  # ticks 0..K
+    assert not (out / "trajectory.stream").exists()
     ref = reference(spec)
     np.testing.assert_array_equal(t, ref.t[: p.shape[0]])
     np.testing.assert_array_equal(p, ref.p[: p.shape[0]])
