@@ -3,13 +3,14 @@
 
 Usage::
 
-    python bench/recording_overhead.py [--spec specs/rectangle_2d.toml] [--ticks 3000] [--reps 3]
+    python bench/recording_overhead.py [--spec specs/rectangle_2d.toml] [--ticks 3000] [--reps 3] [--json FILE]
 
 Runs ``formation run SPEC`` with recording (the run's recorder writes ``recording.rrd`` from the
 agents' telemetry and the coordinator's world batches) and with ``--no-record``, interleaved
 (A B A B ...: the machine drifts), and reports ticks/s of the coordinator's tick loop (best and
 median) and their ratio. During every recorded run it samples the resident memory of each child
 process from ``/proc`` and reports the peak per role (agents, coordinator, recorder, router).
+``--json FILE`` writes the figures through ``bench/record.py`` (with the rerun-sdk version).
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ import sys
 import tempfile
 import threading
 from pathlib import Path
+from typing import Any
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "bench"))
@@ -69,6 +71,7 @@ def main() -> int:
     parser.add_argument("--spec", type=Path, default=ROOT / "specs" / "rectangle_2d.toml")
     parser.add_argument("--ticks", type=int, default=3000, help="ticks per run (default 3000)")
     parser.add_argument("--reps", type=int, default=3, help="interleaved pairs of runs (default 3)")
+    parser.add_argument("--json", metavar="FILE", help="write the results (bench/record.py) to FILE")
     args = parser.parse_args()
     with tempfile.TemporaryDirectory(prefix="bench-recording-") as tmp_dir:
         tmp = Path(tmp_dir)
@@ -95,7 +98,29 @@ def main() -> int:
     median_ratio = statistics.median(on) / statistics.median(off)
     print(f"ratio with / without:   best {max(on) / max(off):.2f}, median {median_ratio:.2f}")
     print("peak RSS with recording (MB): " + ", ".join(f"{role} {mb:.0f}" for role, mb in sorted(peaks.items())))
+    if args.json:
+        import record as bench_record  # (bench/record.py; `record` is the loop's flag above)
+
+        bench_record.write(args.json, "recording_overhead", {
+            "spec": args.spec.name, "ticks": args.ticks, "with_recording": on, "without": off,
+            "ratio_best": max(on) / max(off), "ratio_median": median_ratio, "peak_rss_mb": peaks})
     return 0
+
+
+def markdown(doc: dict[str, Any]) -> str:
+    """docs/performance.md's section for a ``--json`` document."""
+    import record
+
+    r = doc["results"]
+    lines = ["## Recording overhead", "",
+             f"Lockstep `formation run` of `{r['spec']}`, {r['ticks']} ticks, with and without recording "
+             "(interleaved); ticks/s of the coordinator's tick loop.", "",
+             "| | ticks/s |", "|---|---|",
+             f"| with recording | {record.spread(r['with_recording'], '{:.1f}')} |",
+             f"| without | {record.spread(r['without'], '{:.1f}')} |",
+             f"| ratio (best, median) | {r['ratio_best']:.2f}, {r['ratio_median']:.2f} |", "",
+             "Peak RSS with recording (MB): " + ", ".join(f"{k} {v:.0f}" for k, v in sorted(r["peak_rss_mb"].items()))]
+    return "\n".join(lines)
 
 
 if __name__ == "__main__":
