@@ -203,3 +203,27 @@ def test_pieces_started_one_by_one(tmp_path: Path) -> None:
     assert codes == [0, 0, 0, 0]
     assert not wait_gone([a.pid for a in agents], 1.0)
     assert_matches_reference(spec, out)
+
+
+def test_a_strided_trajectory_keeps_every_nth_tick_and_the_last(tmp_path: Path) -> None:
+    """``formation coordinator --stride 40`` over 210 ticks: ``trajectory.npz`` holds ticks 0, 40,
+    ..., 200 and the last, 210, exactly the reference's rows there (the rows go through
+    ``trajectory.stream`` during the run, which is gone afterwards)."""
+    spec = write_spec(tmp_path, "rectangle_2d", ticks=210)
+    out = tmp_path / "out"
+    run_id = new_run_id("stride")
+    with router() as endpoint:
+        common = ["--connect", endpoint, "--run-id", run_id, "--no-record"]
+        agents = [subprocess.Popen(formation("agent", str(spec), "--id", str(i), *common)) for i in (1, 2, 3, 4)]
+        coordinator = subprocess.run(formation("coordinator", str(spec), "--out", str(out), "--quiet", "--stride",
+                                               "40", *common), capture_output=True, text=True, timeout=120, check=False)
+        codes = [a.wait(timeout=30) for a in agents]
+    assert coordinator.returncode == 0, coordinator.stderr
+    assert codes == [0, 0, 0, 0]
+    t, p, _ = trajectory(out)
+    ref = reference(spec)
+    kept = [*range(0, 211, 40), 210]
+    np.testing.assert_array_equal(p, ref.p[kept])
+    np.testing.assert_array_equal(t, ref.t[kept])
+    assert not (out / "trajectory.stream").exists()
+    assert summary(out)["ticks"] == 210
