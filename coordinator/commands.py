@@ -26,8 +26,9 @@ def register(sub: Any) -> None:
         description="Run SPEC over Zenoh: start a router on a free loopback port (unless --connect is given), "
                     "`formation coordinator` and one `formation agent --id N` process per agent; write "
                     "DIR/summary.json (backend \"zenoh\"), DIR/trajectory.npz and DIR/recording.rrd. "
-                    "Ctrl-C stops every process, keeps the outputs so far and exits 130; otherwise the exit "
-                    "code is the coordinator's (3: an agent was lost with on_agent_loss = \"abort\").",
+                    "Ctrl-C stops every process, keeps the outputs so far and exits 130 (143 for SIGTERM); "
+                    "otherwise the exit code is the coordinator's (3: an agent was lost with "
+                    "on_agent_loss = \"abort\").",
         epilog=_EPILOG_PIECES)
     p.add_argument("spec", metavar="SPEC", help="formation spec file (.toml)")
     p.add_argument("--out", required=True, metavar="DIR", help="output directory (created if missing)")
@@ -219,7 +220,12 @@ def cmd_run(args: argparse.Namespace) -> int:
         live_url=live_url, secure=args.secure, tls=tls,
         neighbours=run_neighbours(_analysis.model) if args.secure else {}, ros2_domain=ros2_domain,
     )
-    code = launcher.run()
+    from formation.trajectory_stream import salvage
+
+    try:
+        code = launcher.run()
+    finally:  # every child is gone: a coordinator that did not finish (killed, or stopped) left
+        salvage(out)  # trajectory.stream, whose rows (at most FLUSH_S behind) become trajectory.npz
     if record:
         load_recorder("salvage", "formation run")(out, "formation run")
     return code

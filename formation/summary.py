@@ -112,6 +112,7 @@ class DistributedSummary(Summary):
     truth_resends: int
     ignored_messages: int
     query_retries: dict[str, int | None]  # per agent: recovery queries (lockstep)
+    recovered_samples: dict[str, int | None]  # per agent: neighbours' samples that came back by a recovery query
     profile_us_per_tick: dict[str, dict[str, float]]
     recording: RecordingTable
     recording_parts: list[str]  # always empty (one recorder writes recording.rrd; kept for old readers)

@@ -116,11 +116,14 @@ NO_PROCESS = Identity(0, 0, "")
 
 @dataclass(frozen=True)
 class AgentView:
-    """What the shell reads of the core: its neighbours (slot order) and how the run ended for it
-    (``ended``: the coordinator's ``end`` or ``abort``, None while it runs)."""
+    """What the shell reads of the core: its neighbours (slot order), how the run ended for it
+    (``ended``: the coordinator's ``end`` or ``abort``, None while it runs), and the layout of the
+    neighbours' position records (``d`` dims, ``exchange_lengths`` floats of exchange each)."""
 
     neighbour_ids: tuple[int, ...]
     ended: str | None
+    d: int
+    exchange_lengths: tuple[int, ...]
 
 
 @dataclass
@@ -411,7 +414,7 @@ class AgentCore:
 
     def view(self) -> AgentView:
         """What the shell may read of the core."""
-        return AgentView(self.neighbour_ids, self.ended)
+        return AgentView(self.neighbour_ids, self.ended, self.d, tuple(self.exchange_lengths))
 
     def _take(self) -> list[Output]:
         out, self.out = self.out, []

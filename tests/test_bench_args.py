@@ -24,6 +24,8 @@ CASES = [
     ("tick_work.py", ["--agents", "2"], "--agents"),
     ("ros2_bridge.py", ["--ticks", "0"], "--ticks: expected an integer >= 1, got 0"),
     ("ros2_bridge.py", ["--reps", "-1"], "--reps: expected an integer >= 1, got -1"),
+    ("crash_rows.py", ["--after", "0"], "--after: expected a number > 0, got 0"),
+    ("crash_rows.py", ["--repeat", "0"], "--repeat: expected an integer >= 1, got 0"),
 ]
 
 

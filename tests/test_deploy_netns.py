@@ -222,7 +222,7 @@ def test_lockstep_across_namespaces_equals_the_reference(testbed: None, cluster:
     assert sim.returncode == 0, sim.stderr
     a, b = np.load(out / "trajectory.npz"), np.load(ref / "trajectory.npz")
     assert a["p"].shape == b["p"].shape == (151, 4, 2)
-    assert float(np.max(np.abs(a["p"] - b["p"]))) <= 1e-9
+    np.testing.assert_array_equal(a["p"], b["p"])  # bit for bit, as on one host
     assert summary["lost_readings"] == json.loads((ref / "summary.json").read_text())["lost_readings"]
 
 
@@ -234,14 +234,14 @@ def test_realtime_survives_a_link_outage_and_recovers(testbed: None, cluster: Cl
     out = tmp_path / "realtime"
     # a lease longer than the outage (plus TCP's retransmission back-off), as on a real network
     coordinator = start_run(cluster, spec, out, "fmtest-realtime", "realtime", lease_ms=10_000)
-    checkpoint = out / "trajectory.npz"
-    # the cut comes once the run is well under way: at the checkpoint after tick 0's (2 s later)
+    # the cut comes once the run is well under way: 100 ticks on disk (trajectory.stream)
     try:
         wait_checkpoint(out, coordinator.proc, ticks=100, timeout=60)  # 100 ticks of 0.01 s: 1 s
     except (RuntimeError, TimeoutError) as failure:
         raise AssertionError(cluster.tail()) from failure
-    with np.load(checkpoint) as f:
-        t_cut = float(f["t"][-1])
+    from formation.trajectory_stream import STREAM, read_stream
+
+    t_cut = float(read_stream(out / STREAM)["t"][-1])
     _, _, cut, _ = HOSTS[NS_B]
     ip("-n", NS_B, "link", "set", cut, "down")
     down_at = time.monotonic()

@@ -94,7 +94,7 @@ def test_sigkilled_agent_in_a_recorded_run_leaves_a_valid_recording(tmp_path: Pa
     s = summary(out)
     _, p, _ = trajectory(out)
     assert p.shape[0] == s["ticks"] + 1
-    assert float(np.max(np.abs(p - reference(spec).p[: s["ticks"] + 1]))) < 1e-9
+    np.testing.assert_array_equal(p, reference(spec).p[: s["ticks"] + 1])  # bit for bit
 
 
 def test_sigkilled_coordinator_under_run_stops_everything_with_a_message(tmp_path: Path) -> None:
@@ -105,7 +105,7 @@ def test_sigkilled_coordinator_under_run_stops_everything_with_a_message(tmp_pat
         coordinator = find_child(run.pid, "coordinator")
         find_child(run.pid, "--id", "4")
         watcher.wait_tick(100)
-        wait_checkpoint(out, run)  # (written by a thread of the coordinator, soon after tick 0)
+        on_disk = wait_checkpoint(out, run, ticks=100)  # (appended to trajectory.stream every 0.25 s)
         kids = descendants(run.pid)
         killed_at = time.monotonic()
         kill_quietly(coordinator)
@@ -121,9 +121,11 @@ def test_sigkilled_coordinator_under_run_stops_everything_with_a_message(tmp_pat
     # the recorder closes its file when the coordinator is lost (or the run salvages it)
     assert recordings(out) == [out / "recording.rrd"]
     verify_recording(out / "recording.rrd")
-    # the last checkpoint (the first follows tick 0, then every 2 s) is a prefix of the reference
+    # what the coordinator had appended to trajectory.stream, made trajectory.npz by the launcher,
+    # is a prefix of the reference; it holds at least what was on disk before the kill
     t, p, _ = trajectory(out)
-    assert p.shape[0] >= 2  # ticks 0..K, K >= 1
+    assert p.shape[0] >= on_disk + 1  # ticks 0..K
+    assert not (out / "trajectory.stream").exists()
     ref = reference(spec)
     np.testing.assert_array_equal(t, ref.t[: p.shape[0]])
     np.testing.assert_array_equal(p, ref.p[: p.shape[0]])
@@ -155,7 +157,7 @@ def test_frozen_agent_with_freeze_policy_completes_and_is_cleaned_up(tmp_path: P
     _, p, ids = trajectory(out)
     row = list(ids).index(4)
     assert np.all(p[k:, row] == p[k, row])
-    assert float(np.max(np.abs(p[: k + 1] - reference(spec).p[: k + 1]))) < 1e-9  # exact up to the loss
+    np.testing.assert_array_equal(p[: k + 1], reference(spec).p[: k + 1])  # bit for bit up to the loss
     # and after it, the reference with agent 4 frozen from k (its neighbours hold their last reading)
     print(f"lost at tick {k}; neighbours silent from {assert_equals_frozen_reference(spec, out, 4)}")
     assert time.monotonic() - stopped_at < 60  # a lost frozen agent does not hold the run: 900 ticks take ~3 s

@@ -49,8 +49,8 @@ def assert_prefix_of_reference(spec: Path, out: Path, ticks: int) -> None:
     t, p, _ = trajectory(out)
     assert p.shape[0] == ticks + 1
     ref = reference(spec)
-    assert float(np.max(np.abs(p - ref.p[: ticks + 1]))) < 1e-9
-    np.testing.assert_allclose(t, ref.t[: ticks + 1], rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(p, ref.p[: ticks + 1])  # bit for bit (tests/test_distributed_lockstep.py)
+    np.testing.assert_array_equal(t, ref.t[: ticks + 1])
 
 
 def test_sigkilled_agent_aborts_with_exit_3_naming_agent_and_tick(tmp_path: Path) -> None:
@@ -224,6 +224,91 @@ def test_dead_coordinator_makes_agents_exit_within_seconds(tmp_path: Path) -> No
     for i, err in zip((1, 2, 3, 4), errors, strict=True):
         assert re.fullmatch(rf"formation: error: agent {i}: the coordinator of run '{run_id}' was lost at tick "
                             r"\d+; stopping\n", err), err
+
+
+@pytest.mark.parametrize("who", ["coordinator", "agent"])
+def test_sigterm_on_coordinator_or_agent_exits_143_and_keeps_the_outputs(tmp_path: Path, who: str) -> None:
+    """``formation coordinator`` and ``formation agent`` started by hand (as under Compose or a
+    service manager) exit 128 + 15 on SIGTERM. The coordinator names the signal and writes its
+    outputs, an exact prefix of the reference; a SIGTERMed agent is a lost agent to the coordinator
+    (exit 3), whose outputs are kept all the same."""
+    spec = write_spec(tmp_path, "rectangle_2d", ticks=LONG)
+    out = tmp_path / "out"
+    run_id = new_run_id(f"term-{who}")
+    with router() as endpoint:
+        common = ["--connect", endpoint, "--run-id", run_id, "--no-record"]
+        agents = [subprocess.Popen(formation("agent", str(spec), "--id", str(i), *common),
+                                   stderr=subprocess.PIPE, text=True) for i in (1, 2, 3, 4)]
+        coordinator = subprocess.Popen(formation("coordinator", str(spec), "--out", str(out), "--quiet", *common),
+                                       stderr=subprocess.PIPE, text=True)
+        watcher = TruthWatcher(endpoint, run_id)
+        try:
+            watcher.wait_tick(50)
+            victim = coordinator if who == "coordinator" else agents[2]
+            victim.send_signal(signal.SIGTERM)
+            errors = {p.pid: p.communicate(timeout=60)[1] for p in [coordinator, *agents]}
+        finally:
+            watcher.close()
+            for p in [*agents, coordinator]:
+                stop(p)
+    assert victim.returncode == 128 + signal.SIGTERM, errors[victim.pid]
+    s = summary(out)
+    if who == "coordinator":
+        assert errors[coordinator.pid] == (f"formation: interrupted by SIGTERM at tick {s['ticks']}; "
+                                           f"outputs written to {out}\n")
+        assert (s["status"], s["error"]) == ("interrupted", f"interrupted by SIGTERM at tick {s['ticks']}")
+    else:
+        assert coordinator.returncode == 3, errors[coordinator.pid]
+        assert s["status"] == "agent-lost"
+        assert errors[coordinator.pid].endswith(f"formation: error: {s['error']}\n"), errors[coordinator.pid]
+        assert s["error"].startswith("agent 3 lost at tick ")
+    assert s["ticks"] >= 50
+    assert_prefix_of_reference(spec, out, s["ticks"])
+
+
+def test_tick0_checkpoint_is_on_disk_before_the_first_truth(tmp_path: Path) -> None:
+    """The coordinator is SIGKILLed from the callback that receives its first truth (tick 0),
+    microseconds after it was put: ``trajectory.npz`` must already hold tick 0, and whatever it
+    holds must be exactly the reference's first rows. A checkpoint that came only after tick 0 (or
+    after the first 2 s) would not be there."""
+    import zenoh
+
+    from transport.keys import KeySpace
+    from transport.session import client_options, open_session
+
+    spec = write_spec(tmp_path, "rectangle_2d", ticks=LONG)
+    out = tmp_path / "out"
+    run_id = new_run_id("tick0")
+    with router() as endpoint:
+        common = ["--connect", endpoint, "--run-id", run_id, "--no-record"]
+        coordinator = subprocess.Popen(formation("coordinator", str(spec), "--out", str(out), "--quiet", *common),
+                                       stderr=subprocess.PIPE, text=True)
+        session = open_session(client_options([endpoint], None))
+        killed: list[float] = []
+
+        def on_truth(_sample: zenoh.Sample) -> None:
+            if not killed:
+                os.kill(coordinator.pid, signal.SIGKILL)
+                killed.append(time.monotonic())
+
+        session.declare_subscriber(KeySpace(run_id).truth(1), on_truth)
+        agents = [subprocess.Popen(formation("agent", str(spec), "--id", str(i), *common),
+                                   stderr=subprocess.PIPE, text=True) for i in (1, 2, 3, 4)]
+        try:
+            coordinator.communicate(timeout=120)  # (bounds only a run that never starts)
+        finally:
+            session.close()  # type: ignore[no-untyped-call]
+            for proc in [*agents, coordinator]:
+                stop(proc)
+                if proc.stderr:
+                    proc.stderr.close()
+    assert killed, "no truth seen"
+    assert coordinator.returncode == -signal.SIGKILL
+    t, p, _ = trajectory(out)
+    assert p.shape[0] >= 1
+    ref = reference(spec)
+    np.testing.assert_array_equal(p, ref.p[: p.shape[0]])  # bit for bit (the reference's contract)
+    np.testing.assert_array_equal(t, ref.t[: t.shape[0]])
 
 
 def test_freeze_policy_keeps_going_with_the_lost_agent_frozen(tmp_path: Path) -> None:

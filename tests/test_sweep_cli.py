@@ -219,7 +219,7 @@ def test_zenoh_backend_gives_the_reference_rows(tmp_path: Path) -> None:
     assert rows.keys() == ref.keys()
     for key, row in rows.items():
         for column in ("rms_distance_error", "max_distance_error", "orientation_error_deg", "drift_speed"):
-            assert float(row[column]) == pytest.approx(float(ref[key][column]), rel=1e-9, abs=1e-12), (key, column)
+            assert row[column] == ref[key][column], (key, column)  # the same trajectory: the same floats
         assert row["converged"] == ref[key]["converged"]
     assert not (out / "zenoh-runs").exists()  # finished runs are cleaned up
     assert mentioning(str(out)) == []
@@ -228,9 +228,11 @@ def test_zenoh_backend_gives_the_reference_rows(tmp_path: Path) -> None:
 
 @pytest.mark.slow
 @pytest.mark.skipif(not _zenoh_ok(), reason="`formation run` (coordinator.commands) is not installed")
-@pytest.mark.parametrize(("sig", "code"), [(signal.SIGINT, 130), (signal.SIGKILL, -signal.SIGKILL)])
+@pytest.mark.parametrize(("sig", "code"),
+                         [(signal.SIGINT, 130), (signal.SIGTERM, 143), (signal.SIGKILL, -signal.SIGKILL)])
 def test_ctrl_c_stops_zenoh_runs_and_every_process(tmp_path: Path, sig: signal.Signals, code: int) -> None:
-    """Ctrl-C is forwarded to the runs; a sweep killed outright takes them along all the same."""
+    """Ctrl-C (or a SIGTERM, exit 143) is forwarded to the runs; a sweep killed outright takes them
+    along all the same."""
     out = tmp_path / "zi"
     proc = subprocess.Popen(
         [sys.executable, "-m", "formation", "sweep", RECTANGLE, "--backend", "zenoh", "--jobs", "2", "--seeds", "2",
