@@ -12,7 +12,7 @@ from typing import Any
 
 from formation.errors import UsageError, raise_terminated
 from formation.outputs import SPEC_COPY
-from recording.run_files import load_run, run_dir
+from formation.run_files import load_run, run_dir
 
 RECORDING = "recording.rrd"
 #: How much the recorder lowers its CPU priority by default (``--nice``): it is not on the run's critical path.

@@ -22,7 +22,7 @@ from numpy.typing import NDArray
 
 from formation.metrics import distance_errors, orientation_errors_deg
 from formation.outputs import atomic_output
-from recording.run_files import Run
+from formation.run_files import Run
 
 FloatArray = NDArray[np.float64]
 
@@ -204,7 +204,7 @@ def paper_figures(specs_dir: Path, out: Path) -> list[Path]:
     import tempfile
 
     from formation.cli import main as formation_main
-    from recording.run_files import load_run
+    from formation.run_files import load_run
 
     out.mkdir(parents=True, exist_ok=True)
     written: list[Path] = []

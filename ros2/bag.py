@@ -19,8 +19,8 @@ import numpy as np
 
 from formation.errors import UsageError
 from formation.outputs import atomic_output
+from formation.run_files import Run
 from ros2.messages import DEFAULT_PREFIX, TickMessages, serialize, stamp_ns
-from ros2.run_data import RunData
 
 #: Tolerance (s) when thinning to --rate: an instant this close to the next due time is kept.
 RATE_SLACK_S = 1e-9
@@ -51,7 +51,7 @@ def kept_rows(t: np.ndarray, rate_hz: float | None) -> list[int]:
     return rows
 
 
-def write_bag(run: RunData, out: Path, rate_hz: float | None = None, prefix: str = DEFAULT_PREFIX) -> BagReport:
+def write_bag(run: Run, out: Path, rate_hz: float | None = None, prefix: str = DEFAULT_PREFIX) -> BagReport:
     """Write ``run`` to ``out`` (a ``.mcap`` file); returns what was written.
 
     ``cmd`` at row ``r`` is ``(p[r + 1] - p[r]) / (t[r + 1] - t[r])``, the world velocity applied

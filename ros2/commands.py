@@ -80,10 +80,10 @@ def cmd_bag(args: argparse.Namespace) -> int:
     out = Path(args.out)
     if out.suffix != ".mcap":
         raise UsageError(f"--out: expected a file name ending in .mcap, got {args.out!r}")
+    from formation.run_files import load_run
     from ros2.bag import write_bag
-    from ros2.run_data import load_run_data
 
-    run = load_run_data(args.dir, args.spec)
+    run = load_run(args.dir, args.spec, summary_required=False)
     report = write_bag(run, out, args.rate, args.prefix)
     print(f"wrote {report.path} ({report.instants} instants, {sum(report.messages.values())} messages on "
           f"{len(report.messages)} topics)")

@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 
 from formation.cli import main
+from formation.run_files import load_run
 from recording.figures import error_figure, trajectory_figure
-from recording.run_files import load_run
 from recording.screenshot import decode_png, distinct_colours
 from tests.recording_support import ROOT
 

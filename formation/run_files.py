@@ -1,6 +1,8 @@
 """A run's output directory read back: ``summary.json``, ``trajectory.npz`` and its spec.
 
-What ``formation plot`` and the figures work on (``formation view`` only needs the directory).
+What ``formation plot``, the figures and ``formation bag`` work on (``formation view`` only needs
+the directory). A run whose coordinator died left ``trajectory.stream``: its rows become
+``trajectory.npz`` first (:func:`formation.trajectory_stream.salvage`).
 """
 
 from __future__ import annotations
@@ -24,12 +26,15 @@ FloatArray = NDArray[np.float64]
 
 @dataclass(frozen=True)
 class Run:
-    """A run read back: ``t`` (T,) s, ``p`` (T, n, d) world positions, the summary dict, the model."""
+    """A run read back: ``t`` (T,) s, ``p`` (T, n, d) m world positions, ``state`` (T, n, S) the
+    robot's state beyond position (None when S = 0), the summary (``{}`` when the directory has
+    none and none was required), and the compiled model."""
 
     t: FloatArray
     p: FloatArray
     summary: dict[str, Any]
     model: FormationModel
+    state: FloatArray | None = None
 
 
 def run_dir(path: str) -> Path:
@@ -54,31 +59,52 @@ def find_spec(out: Path, summary: dict[str, Any], given: str | None) -> Path:
                      "pass --spec SPEC")
 
 
-def load_run(path: str, spec_path: str | None = None) -> Run:
-    """Read a run directory into a :class:`Run` (one-line errors on bad input)."""
+def _summary(out: Path, path: str, required: bool) -> dict[str, Any]:
+    try:
+        summary: dict[str, Any] = json.loads((out / SUMMARY).read_text())
+    except FileNotFoundError:
+        if not required:
+            return {}
+        raise UsageError(f"{path}: no {SUMMARY} (expected the --out DIR of formation run/simulate)") from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        if not required:
+            return {}
+        raise UsageError(f"{out / SUMMARY}: not valid JSON ({err})") from None
+    return summary
+
+
+def load_run(path: str, spec_path: str | None = None, *, summary_required: bool = True) -> Run:
+    """Read a run directory into a :class:`Run` (one-line errors on bad input): its trajectory with
+    the robot's state, and its spec (``spec_path``, else the run's copy, else the summary's path)."""
     out = run_dir(path)
     from formation.trajectory_stream import salvage
 
     salvage(out)  # a coordinator that died left trajectory.stream: its rows become trajectory.npz
-    try:
-        summary: dict[str, Any] = json.loads((out / SUMMARY).read_text())
-    except FileNotFoundError:
-        raise UsageError(f"{path}: no {SUMMARY} (expected the --out DIR of formation run/simulate)") from None
-    except (json.JSONDecodeError, UnicodeDecodeError) as err:
-        raise UsageError(f"{out / SUMMARY}: not valid JSON ({err})") from None
+    summary = _summary(out, path, summary_required)
     try:
         with np.load(out / TRAJECTORY) as data:
-            t, p, ids = np.asarray(data["t"], float), np.asarray(data["p"], float), np.asarray(data["ids"])
+            arrays = {k: np.asarray(data[k]) for k in data.files}
     except FileNotFoundError:
-        raise UsageError(f"{path}: no {TRAJECTORY}") from None
-    except (KeyError, ValueError, OSError, zipfile.BadZipFile) as err:
+        raise UsageError(f"{path}: no {TRAJECTORY} (expected the --out DIR of a finished formation run/simulate)"
+                         ) from None
+    except (ValueError, OSError, zipfile.BadZipFile) as err:
         raise UsageError(f"{out / TRAJECTORY}: unreadable ({err})") from None
+    missing = [k for k in ("t", "p", "ids") if k not in arrays]
+    if missing:
+        raise UsageError(f"{out / TRAJECTORY}: no array {missing[0]!r} (expected t, p, ids)")
+    t, p, ids = arrays["t"].astype(np.float64), arrays["p"].astype(np.float64), arrays["ids"]
     spec_file = find_spec(out, summary, spec_path)
     model = compile_model(load_spec(spec_file))
     spec = model.spec
     if [int(i) for i in ids] != [int(i) for i in model.ids] or p.ndim != 3 or p.shape[1:] != (model.n, model.d):
         raise UsageError(f"--spec: {spec_file} (agents {list(spec.ids)}, {spec.dimension}-D) does not match the run "
                          f"in {path} (agents {[int(i) for i in ids]}, positions {tuple(p.shape)})")
-    if t.shape != (p.shape[0],):
-        raise UsageError(f"{out / TRAJECTORY}: t has shape {t.shape}, expected ({p.shape[0]},)")
-    return Run(t=t, p=p, summary=summary, model=model)
+    if t.shape != (p.shape[0],) or len(t) == 0:
+        raise UsageError(f"{out / TRAJECTORY}: t has shape {t.shape}, expected ({p.shape[0]},) with at least one tick")
+    state = None
+    width, name = model.robot.width, model.robot.dynamics.state_name
+    if width:
+        if name not in arrays:
+            raise UsageError(f"{out / TRAJECTORY}: no array {name!r} (the robot model's state)")
+        state = arrays[name].astype(np.float64).reshape(len(t), model.n, width)
+    return Run(t=t, p=p, summary=summary, model=model, state=state)
