@@ -35,6 +35,9 @@ if TYPE_CHECKING:
 HOUSEKEEPING_S = 0.1
 #: Timeout of one discovery ping or recovery query (s).
 QUERY_TIMEOUT_S = 1.0
+#: Depth of the truth's ring channel: when it is full the oldest truth is dropped, and the reader
+#: takes the newest one there is, so no truth a newer one superseded is ever worked on.
+TRUTH_RING = 4
 
 
 @dataclass(frozen=True)
@@ -63,6 +66,8 @@ class AgentProcess:
         self.lock = threading.Lock()
         self.turns = Turns(self.core, self.lock, self._dispatch, lambda: router_reachable(session), HOUSEKEEPING_S)
         self.exit: Exit | None = None
+        #: truths dropped unread because a newer one was already there (the truth thread's count)
+        self.superseded_truths = 0
         #: set (under the lock) when :meth:`run` is over: the caller closes the session next, and a
         #: callback still in flight must not put on it ("session closed", printed by zenoh-python)
         self.closed = False
@@ -91,6 +96,23 @@ class AgentProcess:
 
     # The hot callbacks call the core directly, and skip the dispatch when the core returned
     # nothing: a sample that completes no tick does not move the core's deadline either.
+
+    def _read_truths(self, subscriber: Any) -> None:
+        """The truth thread: block on the truth's ring channel, take the newest truth there is (the
+        older ones, superseded, are dropped unread: :attr:`superseded_truths`) and hand it to the core.
+        Ends when the session closes."""
+        import zenoh
+
+        recv, try_recv, on_truth = subscriber.recv, subscriber.try_recv, self._on_truth
+        while True:
+            try:
+                sample = recv()
+                while (newer := try_recv()) is not None:
+                    sample = newer
+                    self.superseded_truths += 1
+            except zenoh.ZError:
+                return
+            on_truth(sample)
 
     def _on_truth(self, sample: zenoh.Sample) -> None:
         data = sample.payload.to_bytes()
@@ -136,7 +158,9 @@ class AgentProcess:
         self.queriers = [s.declare_querier(keys.position(j), timeout=QUERY_TIMEOUT_S) for j in core.neighbour_ids]
         for slot, j in enumerate(core.neighbour_ids):  # subscriptions before the queryable (see the docstring)
             s.declare_subscriber(keys.position(j), partial(self._on_position, slot))
-        s.declare_subscriber(keys.truth(i), self._on_truth)
+        # the truth: a ring channel read by one thread of ours, newest first (docs/distributed.md, "The collapse")
+        truths = s.declare_subscriber(keys.truth(i), zenoh.handlers.RingChannel(TRUTH_RING))
+        threading.Thread(target=self._read_truths, args=(truths,), name="truths", daemon=True).start()
         s.declare_subscriber(keys.control, lambda sample: self._feed(core.on_control, sample.payload.to_bytes()))
         s.declare_queryable(keys.position(i), self._on_query)
         watch_tokens(s, keys.alive_coordinator, self._on_coordinator)

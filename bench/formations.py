@@ -36,3 +36,33 @@ def strip_spec(n: int, ticks: int, dt: float = 0.01, jitter: float = 0.1, seed: 
     lines += ["[[orientation]]", "agents = [1, 2]", f"vector = [{float(v[0])!r}, {float(v[1])!r}]", ""]
     lines += ["[run]", f"dt = {dt}", f"duration = {ticks * dt!r}", f"seed = {seed}", ""]
     return "\n".join(lines)
+
+
+def ring_positions(n: int, spacing: float = 1.5) -> np.ndarray:
+    """Target positions (n, 2) of the ring: ``n`` agents on a circle of radius ``n * spacing / (2 pi)`` m."""
+    radius = n * spacing / (2.0 * np.pi)
+    angle = 2.0 * np.pi * np.arange(n) / n
+    return np.stack([radius * np.cos(angle), radius * np.sin(angle)], axis=1)
+
+
+def ring_spec(n: int, ticks: int, dt: float = 0.01, jitter: float = 0.1, seed: int = 0, spacing: float = 1.5) -> str:
+    """TOML text of the ring: agent i senses i +- 1 and i +- 2 (4 neighbours each, ``n`` >= 5 agents),
+    desired distances from the exact circle positions, edge (1, 2) with the orientation constraint,
+    initial positions the target perturbed by a seeded Gaussian of ``jitter`` m; ``ticks`` periods of ``dt`` s."""
+    if n < 5:
+        raise ValueError(f"ring: expected at least 5 agents (each senses i +- 1 and i +- 2), got {n}")
+    rng = np.random.default_rng(seed)
+    target = ring_positions(n, spacing)
+    start = target + jitter * rng.standard_normal(target.shape)
+    lines = [f'name = "ring-{n}"', "dimension = 2", ""]
+    for i, p in enumerate(start, start=1):
+        lines += ["[[agents]]", f"id = {i}", f"position = [{float(p[0])!r}, {float(p[1])!r}]", ""]
+    for i in range(n):
+        for step in (1, 2):
+            j = (i + step) % n
+            dist = float(np.linalg.norm(target[j] - target[i]))
+            lines += ["[[edges]]", f"agents = [{min(i, j) + 1}, {max(i, j) + 1}]", f"distance = {dist!r}", ""]
+    v = target[1] - target[0]
+    lines += ["[[orientation]]", "agents = [1, 2]", f"vector = [{float(v[0])!r}, {float(v[1])!r}]", ""]
+    lines += ["[run]", f"dt = {dt}", f"duration = {ticks * dt!r}", f"seed = {seed}", ""]
+    return "\n".join(lines)

@@ -3,10 +3,11 @@
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 from typing import Any
 
-from formation.errors import RunError, UsageError
+from formation.errors import FormationError, RunError, UsageError
 from transport.flags import add_record_flags, add_router_tls_flags, add_session_flags, require_recording, secure_options
 from transport.keys import KeySpace, check_run_id
 from transport.session import DEFAULT_LEASE_MS, DEFAULT_ROUTER_LISTEN
@@ -92,6 +93,7 @@ def register(sub: Any) -> None:
                    help="wait (like for the agents) for `formation recorder` of the run before tick 0, and let it "
                         "finish the recording before reporting completion (a recorder that is up anyway is used too)")
     p.add_argument("--quiet", action="store_true", help="no progress bar and no summary table")
+    p.add_argument("--no-verdict-line", action="store_true", help=argparse.SUPPRESS)  # (formation run prints it)
     p.set_defaults(handler=cmd_coordinator)
 
 
@@ -132,8 +134,25 @@ def cmd_coordinator(args: argparse.Namespace) -> int:
     config = CoordinatorConfig(keys=keys, mode=args.mode or spec.run.mode, out_dir=out, wait_agents_s=args.wait_agents,
                                tick_timeout_s=args.tick_timeout, quiet=args.quiet, stride=args.stride,
                                recorder=args.recorder and not args.no_record)
-    with open_session(options) as session:  # (closed whatever happens)
-        return CoordinatorProcess(analysis, config, session).run()
+    try:
+        with open_session(options) as session:  # (closed whatever happens)
+            code = CoordinatorProcess(analysis, config, session).run()
+    except FormationError as err:  # (reported here, so that the verdict line still comes last)
+        print(f"formation: error: {err}", file=sys.stderr)
+        code = err.exit_code
+    if not args.no_verdict_line:
+        print_verdict_line(out, keys.run_id)
+    return code
+
+
+def print_verdict_line(out: Path, run_id: str) -> None:
+    """Print the ``real time not held: ...`` line of a real-time run of ``run_id`` whose
+    ``summary.json`` in ``out`` says it did not hold (stderr; nothing otherwise)."""
+    from coordinator.outputs import verdict_line
+
+    line = verdict_line(out, run_id)
+    if line is not None:
+        print(line, file=sys.stderr, flush=True)
 
 
 def _run_tls(args: argparse.Namespace) -> Any:
@@ -191,4 +210,5 @@ def cmd_run(args: argparse.Namespace) -> int:
         from recording.verify import salvage_if_unfinished
 
         salvage_if_unfinished(out, "formation run")
+    print_verdict_line(out, run_id)
     return code

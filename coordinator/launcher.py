@@ -167,7 +167,7 @@ class Launcher:
                                          *self._login_args(RECORDER_USER)])
             coordinator_args = ["coordinator", self.spec_path, "--out", str(self.out_dir), "--mode", self.mode,
                                 "--wait-agents", f"{self.wait_agents_s:g}", *common, *self._login_args("coordinator"),
-                                "--recorder" if self.record else "--no-record"]
+                                "--recorder" if self.record else "--no-record", "--no-verdict-line"]
             if self.quiet:
                 coordinator_args.append("--quiet")
             coordinator = self._start("coordinator", coordinator_args)

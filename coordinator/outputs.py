@@ -21,7 +21,7 @@ from coordinator.summary import run_summary
 from formation.analysis import Analysis
 from formation.errors import AgentLostError, RunError
 from formation.metrics import distance_errors
-from formation.outputs import write_summary, write_trajectory
+from formation.outputs import read_summary, write_summary, write_trajectory
 from protocol.coordinator import CoordinatorCore
 
 
@@ -106,6 +106,21 @@ def finish(core: CoordinatorCore, analysis: Analysis, run_id: str, out_dir: Path
         print(f"formation: {stop.message}; outputs written to {out_dir}", file=sys.stderr)
         return stop.exit_code
     raise RunError(stop.message)
+
+
+def verdict_line(out_dir: Path, run_id: str) -> str | None:
+    """``summary.json``'s ``timing.realtime_verdict`` when that summary is of run ``run_id``, in
+    real time, and says real time was not held; None otherwise (no summary, lockstep, held)."""
+    try:
+        summary = read_summary(out_dir)
+    except (OSError, ValueError):
+        return None
+    timing = summary.get("timing")
+    if summary.get("run_id") != run_id or summary.get("mode") != "realtime" or not isinstance(timing, dict):
+        return None
+    if timing.get("realtime_held", True):
+        return None
+    return str(timing.get("realtime_verdict"))
 
 
 def worst_distance_error(core: CoordinatorCore) -> float:

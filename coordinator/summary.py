@@ -10,6 +10,7 @@ from typing import TYPE_CHECKING, Any
 
 from formation.metrics import summarise
 from protocol.codec import Report
+from protocol.coordinator import lag_summary
 from protocol.samples import Samples, quantiles
 
 if TYPE_CHECKING:
@@ -52,9 +53,49 @@ def _fraction(part: int, whole: int) -> float | None:
     return part / whole if whole else None
 
 
+#: Real time is *held* when at most this share of the commands was stale and of the readings lost.
+HELD_MAX = 0.01
+
+
+def host_processes(reports: dict[int, Report], recorder: bool) -> int:
+    """The run's processes on this (the coordinator's) host: the coordinator, the agents whose
+    report names this host, the recorder when one took part (the router is not counted: it may be
+    anywhere)."""
+    here = socket.gethostname()
+    return 1 + sum(1 for r in reports.values() if r.host == here) + int(recorder)
+
+
+def cores() -> int:
+    """The CPU cores this process may run on."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return os.cpu_count() or 1
+
+
+def verdict(stale: int, integrations: int, lost: int, readings: int, completed: bool, processes: int,
+            n_cores: int) -> tuple[bool, str]:
+    """``(held, sentence)``: whether real time was held (at most :data:`HELD_MAX` of the commands
+    stale and of the readings lost, and the run completed) and one sentence that says so; the
+    not-held sentence begins ``real time not held:`` and names both fractions with their
+    denominators, ``processes`` and ``n_cores``."""
+    fs = stale / integrations if integrations else 0.0
+    fl = lost / readings if readings else 0.0
+    held = completed and fs <= HELD_MAX and fl <= HELD_MAX
+    figures = (f"{100 * fs:.1f} % of the commands were stale ({stale} of {integrations} integrations) and "
+               f"{100 * fl:.1f} % of the readings lost ({lost} of {readings})")
+    where = f"{processes} processes of the run on this host's {n_cores} cores"
+    if held:
+        return True, f"real time held: {figures}, within {100 * HELD_MAX:g} % each, with {where}."
+    why = "" if completed else "; the run did not complete"
+    return False, (f"real time not held: {figures}, above {100 * HELD_MAX:g} %{why}, with {where}; "
+                   "fewer processes per core (or more hosts) give it room (docs/distributed.md).")
+
+
 def realtime_tables(ids: Sequence[int], reports: dict[int, Report], command_latency_ms: Samples,
                     coordinator_jitter_ms: Samples, stale_commands: dict[int, int],
-                    integrated: dict[int, int]) -> dict[str, Any]:
+                    integrated: dict[int, int], command_lag: dict[int, int] | None = None,
+                    completed: bool = True, processes: int = 1, n_cores: int = 1) -> dict[str, Any]:
     """Real-time statistics: message latency, loop jitter, reading ages, stale and lost per agent.
 
     ``latency_ms`` pools the one-way latencies of every truth message (coordinator -> agent, as
@@ -64,6 +105,8 @@ def realtime_tables(ids: Sequence[int], reports: dict[int, Report], command_late
     integrated``. A reading is lost when no new sample of that neighbour had arrived by the
     agent's sampling instant (or emulated loss dropped it); its age is the time from the
     neighbour's put to the sampling instant (``delay.steps`` periods are part of it by design).
+    ``command_lag``: age in periods -> integrations (:attr:`protocol.coordinator.CoordinatorStats.command_lag`);
+    ``completed``, ``processes`` and ``n_cores`` go into the verdict (:func:`verdict`).
     """
     truth_all: list[Samples] = []
     ages_all: list[Samples] = []
@@ -97,6 +140,7 @@ def realtime_tables(ids: Sequence[int], reports: dict[int, Report], command_late
         }
     lat = percentiles(*truth_all, command_latency_ms)
     jit = percentiles(coordinator_jitter_ms)
+    held, sentence = verdict(stale_total, ticks_total, lost_total, readings_total, completed, processes, n_cores)
     return {
         "latency_ms": {"median": lat["median"], "p99": lat["p99"]},
         "loop_jitter_ms": {"median": jit["median"], "p99": jit["p99"], "max": jit["max"]},
@@ -104,8 +148,17 @@ def realtime_tables(ids: Sequence[int], reports: dict[int, Report], command_late
         "coordinator_loop_jitter_ms": percentiles(coordinator_jitter_ms),
         "timing": {
             "stale_command_fraction": _fraction(stale_total, ticks_total),
+            "stale_commands": stale_total,  # the fraction's numerator
+            "integrations": ticks_total,  # its denominator: agents' integrations carried out (not frozen)
             "lost_reading_fraction": _fraction(lost_total, readings_total),
+            "lost_readings": lost_total,  # the fraction's numerator
+            "readings": readings_total,  # its denominator: readings taken by the agents that reported
+            "command_lag_periods": lag_summary(command_lag or {}),
             "reading_age_ms": percentiles(*ages_all, also=(90,)),
+            "processes": processes,
+            "cores": n_cores,
+            "realtime_held": held,
+            "realtime_verdict": sentence,
         },
         "agents": agents,
     }
@@ -175,7 +228,7 @@ def run_summary(core: CoordinatorCore, analysis: Analysis, run_id: str, wall: fl
         "recording_parts": [],  # (one recorder writes recording.rrd: there are no per-process parts to merge)
     })
     if core.mode == "realtime":
-        integrated = {i: core.lost_at.get(i, core.k) for i in ids}
         summary.update(realtime_tables(ids, reports, c.command_latency_ms, c.loop_jitter_ms, c.stale_commands,
-                                       integrated))
+                                       c.integrations, c.command_lag, core.completed,
+                                       host_processes(reports, core.recorder != "absent"), cores()))
     return summary

@@ -123,6 +123,12 @@ class CoordinatorStats:
     loop_jitter_ms: Samples = field(default_factory=Samples)
     last_latency_ms: dict[int, float] = field(default_factory=dict)
     agent_counts: dict[int, tuple[int, int]] = field(default_factory=dict)  # agent -> (stale, lost) readings
+    #: real time: integrations of each agent (not frozen) that were carried out, the denominator of its
+    #: stale-command fraction (an integration the divergence check stopped is not one)
+    integrations: dict[int, int] = field(default_factory=dict)
+    #: real time: how old the command each integration used was, in periods (0: of that tick) -> count;
+    #: ages of :data:`LAG_CAP` periods or more are counted under LAG_CAP
+    command_lag: dict[int, int] = field(default_factory=dict)
 
 
 class TrajectoryStore:
@@ -246,6 +252,32 @@ class LockstepTicks:
         return min(self.resend_at, self.started_at + self.tick_timeout_s)
 
 
+#: Command ages (periods) of at least this many are counted together (:attr:`CoordinatorStats.command_lag`).
+LAG_CAP = 100
+#: Above this share of stale commands a real-time divergence names them as its likely cause.
+STALE_BLAME = 0.01
+
+
+def lag_summary(histogram: dict[int, int]) -> dict[str, float]:
+    """``median``, ``p99`` and ``max`` of the command ages (periods) counted in ``histogram`` (age ->
+    count; 0 when empty), and ``median_stale``: the median of the ages of at least one period."""
+    def quantile(items: list[tuple[int, int]], q: float) -> float:
+        total = sum(c for _, c in items)
+        if not total:
+            return 0.0
+        rank, seen = q * (total - 1), 0
+        for age, count in items:
+            seen += count
+            if seen > rank:
+                return float(age)
+        return float(items[-1][0])
+
+    items = sorted(histogram.items())
+    stale = [(a, c) for a, c in items if a > 0]
+    return {"median": quantile(items, 0.5), "p99": quantile(items, 0.99),
+            "max": float(items[-1][0]) if items else 0.0, "median_stale": quantile(stale, 0.5)}
+
+
 class RealtimeTicks:
     """Real time: tick ``k`` is integrated at ``t0 + (k + 1) dt`` with each agent's newest command."""
 
@@ -282,12 +314,20 @@ class RealtimeTicks:
         instant = self.t0 + (core.k + 1) * self.dt
         if now < instant:
             return
-        core.stats.loop_jitter_ms.push(1e3 * (now - instant))
-        k, stale = core.k, core.stats.stale_commands
-        for r, agent in enumerate(core.ids):
-            if not core.frozen[r] and self.cmd_tick[r] < k:
-                stale[agent] += 1
+        stats = core.stats
+        stats.loop_jitter_ms.push(1e3 * (now - instant))
+        k = core.k
+        lags = [(agent, k - self.cmd_tick[r]) for r, agent in enumerate(core.ids) if not core.frozen[r]]
         core.advance(now)
+        if core.k == k:  # stopped (diverged): no integration took place
+            return
+        stale, integrations, histogram = stats.stale_commands, stats.integrations, stats.command_lag
+        for agent, lag in lags:
+            integrations[agent] += 1
+            if lag > 0:
+                stale[agent] += 1
+            lag = min(lag, LAG_CAP)
+            histogram[lag] = histogram.get(lag, 0) + 1
 
     def deadline(self, core: CoordinatorCore) -> float:
         return self.t0 + (core.k + 1) * self.dt
@@ -338,7 +378,8 @@ class CoordinatorCore:
         self.alive: set[int] = set()
         self.suspects: dict[int, float] = {}  # agent -> when its token vanished (to be confirmed)
         self.reports: dict[int, codec.Report] = {}
-        self.stats = CoordinatorStats(stale_commands=dict.fromkeys(self.ids, 0))
+        self.stats = CoordinatorStats(stale_commands=dict.fromkeys(self.ids, 0),
+                                      integrations=dict.fromkeys(self.ids, 0))
         self.k = 0  # the tick being computed; ticks completed == k at the end
         self.phase: Phase = "waiting"
         self.ran = False  # tick 0 started (there are outputs to write)
@@ -547,20 +588,20 @@ class CoordinatorCore:
         limit = STATE_LIMIT
         if not _within(self.U, _BELOW_LIMIT):  # an agent sent the wire's limit: it diverges
             self.halt(Stop("error", f"the formation diverged at tick {k} (|u| >= {codec.VALUE_LIMIT:g} m/s); "
-                                    f"is dt too large?", 4), now)
+                                    f"{self.divergence_cause()}", 4), now)
             return
         frozen = self.frozen if self.lost_at else None
         if self.stateful:
             p_next, s_next = self.robot.step_floats(self.p, self.s, self.U, self.frame_rows, frozen)
             if not _within(s_next, limit):
                 self.halt(Stop("error", f"the formation diverged at tick {k} (|state| > {STATE_LIMIT:g}); "
-                                        f"is dt too large?", 4), now)
+                                        f"{self.divergence_cause()}", 4), now)
                 return
         else:
             p_next = integrate(self.p, self.U, self.frame_rows, self.dt, self.spec.control.max_speed, frozen)
         if not _within(p_next, limit):  # also catches NaN
             self.halt(Stop("error", f"the formation diverged at tick {k} (|p| > {STATE_LIMIT:g} m); "
-                                    f"is dt too large?", 4), now)
+                                    f"{self.divergence_cause()}", 4), now)
             return
         self.p = p_next
         if self.stateful:
@@ -576,6 +617,21 @@ class CoordinatorCore:
             return
         self.publish_truth(self.k, now)  # first: the agents work while the caller does its bookkeeping
         self.ticks.begin(self, now)
+
+    def divergence_cause(self) -> str:
+        """The likely cause of a divergence, for its message: in real time with more than
+        :data:`STALE_BLAME` of the commands stale, their share and age (a loop whose commands come
+        periods late can be unstable at a dt the spec's own margin allows); otherwise the step."""
+        stats = self.stats
+        integrations = sum(stats.integrations.values())
+        stale = sum(stats.stale_commands.values())
+        if self.mode != "realtime" or not integrations or stale <= STALE_BLAME * integrations:
+            return "is dt too large?"
+        lag = lag_summary(stats.command_lag)
+        return (f"{100 * stale / integrations:.1f} % of the commands so far were stale ({stale} of {integrations} "
+                f"integrations), applied {lag['median_stale']:g} periods late (median of the stale ones; "
+                f"up to {lag['max']:g}{'+' if lag['max'] >= LAG_CAP else ''}): real time was not held, and a loop "
+                f"whose commands come that late can diverge at a dt the spec allows (formation check)")
 
     # ------------------------------------------------------------------ agents lost
 
