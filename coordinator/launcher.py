@@ -1,8 +1,12 @@
 """``formation run``: start a router, the coordinator and one process per agent, and clean up.
 
 The children are exactly the public commands (``formation router``, ``formation coordinator
-SPEC ...``, ``formation agent SPEC --id N ...``) started with :mod:`subprocess` (never a fork of
-a process holding a Zenoh session), so what runs here is what runs in containers.
+SPEC ...``, ``formation agents SPEC ...``) started with :mod:`subprocess` (never a fork of a
+process holding a Zenoh session), so what runs here is what runs in containers. ``formation
+agents`` imports and checks the spec once and forks one process per agent, each with its own
+session, before opening any (:class:`transport.processes.ForkedChildren`): 100 interpreters
+importing the same modules on 2 cores took 17-21 s to reach tick 0. With ``--secure`` each agent
+has its own credentials and is its own ``formation agent SPEC --id N``.
 
 Process handling:
 
@@ -172,9 +176,12 @@ class Launcher:
                 coordinator_args.append("--quiet")
             coordinator = self._start("coordinator", coordinator_args)
             no_telemetry = [] if self.record else ["--no-record"]
-            for agent_id in self.agent_ids:
-                self._start(f"agent-{agent_id}", ["agent", self.spec_path, "--id", str(agent_id), *common,
-                                                  *no_telemetry, *self._login_args(f"agent-{agent_id}")])
+            if self.secrets is None:  # one pre-imported parent forks them all (`formation agents`)
+                self._start("agents", ["agents", self.spec_path, *common, *no_telemetry])
+            else:  # each with its own credentials
+                for agent_id in self.agent_ids:
+                    self._start(f"agent-{agent_id}", ["agent", self.spec_path, "--id", str(agent_id), *common,
+                                                      *no_telemetry, *self._login_args(f"agent-{agent_id}")])
             return self._supervise(coordinator)
         except KeyboardInterrupt:
             return 128 + self.last_signal

@@ -261,16 +261,21 @@ STALE_BLAME = 0.01
 def lag_summary(histogram: dict[int, int]) -> dict[str, float]:
     """``median``, ``p99`` and ``max`` of the command ages (periods) counted in ``histogram`` (age ->
     count; 0 when empty), and ``median_stale``: the median of the ages of at least one period."""
-    def quantile(items: list[tuple[int, int]], q: float) -> float:
+    def at(items: list[tuple[int, int]], index: int) -> int:  # the index-th smallest age (0-based)
+        seen = 0
+        for age, count in items:
+            seen += count
+            if seen > index:
+                return age
+        return items[-1][0]
+
+    def quantile(items: list[tuple[int, int]], q: float) -> float:  # linear between order statistics
         total = sum(c for _, c in items)
         if not total:
             return 0.0
-        rank, seen = q * (total - 1), 0
-        for age, count in items:
-            seen += count
-            if seen > rank:
-                return float(age)
-        return float(items[-1][0])
+        rank = q * (total - 1)
+        lo, hi = at(items, math.floor(rank)), at(items, math.ceil(rank))
+        return lo + (hi - lo) * (rank - math.floor(rank))
 
     items = sorted(histogram.items())
     stale = [(a, c) for a, c in items if a > 0]
@@ -629,7 +634,8 @@ class CoordinatorCore:
             return "is dt too large?"
         lag = lag_summary(stats.command_lag)
         return (f"{100 * stale / integrations:.1f} % of the commands so far were stale ({stale} of {integrations} "
-                f"integrations), applied {lag['median_stale']:g} periods late (median of the stale ones; "
+                f"integrations), applied {lag['median_stale']:g} period{'' if lag['median_stale'] == 1 else 's'} "
+                f"late (median of the stale ones; "
                 f"up to {lag['max']:g}{'+' if lag['max'] >= LAG_CAP else ''}): real time was not held, and a loop "
                 f"whose commands come that late can diverge at a dt the spec allows (formation check)")
 

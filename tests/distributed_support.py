@@ -200,17 +200,41 @@ def wait_gone(pids: list[int], timeout: float) -> list[int]:
     return [p for p in pids if alive(p)]
 
 
+def descendants(pid: int) -> list[int]:
+    """Every process below ``pid`` (children, grandchildren, ...)."""
+    out: list[int] = []
+    todo = [pid]
+    while todo:
+        kids = children(todo.pop())
+        out += kids
+        todo += kids
+    return out
+
+
+def process_name(pid: int) -> str:
+    """``/proc/<pid>/comm`` (what ``ps`` shows as the command), or "" when gone."""
+    try:
+        return (Path("/proc") / str(pid) / "comm").read_text().strip()
+    except OSError:
+        return ""
+
+
 def find_child(parent: int, *needle: str, timeout: float = 30.0) -> int:
-    """Pid of the child of ``parent`` whose command line contains ``needle`` (consecutive args)."""
+    """Pid of the process below ``parent`` whose command line contains ``needle`` (consecutive args),
+    or, for ``("--id", "N")``, agent N forked by ``formation agents`` (named ``agent-N``)."""
     deadline = time.monotonic() + timeout
     n = len(needle)
+    name = f"agent-{needle[1]}" if n == 2 and needle[0] == "--id" else None
     while time.monotonic() < deadline:
-        for pid in children(parent):
+        for pid in descendants(parent):
+            if name is not None and process_name(pid) == name:
+                return pid
             args = cmdline(pid)
-            if any(tuple(args[i:i + n]) == needle for i in range(len(args))):
+            # (the forking parent's own command line names no single agent)
+            if any(tuple(args[i:i + n]) == needle for i in range(len(args))) and "agents" not in args:
                 return pid
         time.sleep(0.05)
-    raise TimeoutError(f"no child of {parent} with {needle}")
+    raise TimeoutError(f"no process below {parent} with {needle}")
 
 
 def wait_port(port: int, proc: subprocess.Popen[Any], timeout: float = 20.0) -> None:

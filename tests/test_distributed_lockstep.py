@@ -70,12 +70,15 @@ def test_rectangle_equals_reference_in_distinct_processes(tmp_path: Path) -> Non
     s = summary(out)
     procs = s["processes"]
     agent_pids = [procs[f"agent-{i}"]["pid"] for i in (1, 2, 3, 4)]
-    # one OS process per agent, none of them the coordinator; all children of the launcher
+    # one OS process per agent, none of them the coordinator; all forked by one parent (`formation
+    # agents`), which is itself, like the coordinator, a child of the launcher (the test's process)
     assert len(set(agent_pids)) == 4
     assert procs["coordinator"]["pid"] not in agent_pids
-    launcher = {procs["coordinator"]["ppid"]} | {procs[f"agent-{i}"]["ppid"] for i in (1, 2, 3, 4)}
-    assert len(launcher) == 1
-    assert launcher.isdisjoint(agent_pids)
+    forker = {procs[f"agent-{i}"]["ppid"] for i in (1, 2, 3, 4)}
+    assert len(forker) == 1
+    assert forker.isdisjoint(agent_pids)
+    assert procs["coordinator"]["pid"] not in forker
+    assert procs["coordinator"]["ppid"] not in forker  # (the coordinator is not one of them)
     assert s["rejected_messages"] == {"coordinator": 0, "agent-1": 0, "agent-2": 0, "agent-3": 0, "agent-4": 0}
     assert not [p for p in [*agent_pids, procs["coordinator"]["pid"]] if alive(p)]
 

@@ -20,8 +20,8 @@ from tests.distributed_support import (
     TruthWatcher,
     alive,
     assert_equals_frozen_reference,
-    children,
     cmdline,
+    descendants,
     find_child,
     formation,
     kill_quietly,
@@ -72,7 +72,7 @@ def test_sigkilled_agent_aborts_with_exit_3_naming_agent_and_tick(tmp_path: Path
         victim = find_child(run.pid, "--id", "3")
         note(f"agent 3 is pid {victim}")
         note(f"truth of tick {watcher.wait_tick(100)} seen")
-        kids = children(run.pid)
+        kids = descendants(run.pid)
         note("children: " + ", ".join(f"{k} {' '.join(cmdline(k)[3:5])} ({process_state(k)})" for k in kids))
         kill_quietly(victim)
         killed_at = time.monotonic()
@@ -116,8 +116,8 @@ def test_interrupt_stops_every_child_keeps_outputs_and_names_the_signal(tmp_path
     with watched_run(spec, out, run_id, "--no-record") as (run, watcher):
         find_child(run.pid, "--id", "4")
         watcher.wait_tick(50)
-        kids = children(run.pid)
-        assert len(kids) == 5  # coordinator + 4 agents (the router is the test's)
+        kids = descendants(run.pid)
+        assert len(kids) == 6  # coordinator + `formation agents` + its 4 agents (the router is the test's)
         run.send_signal(signum)
         _, err = run.communicate(timeout=60)
     name = signal.Signals(signum).name
@@ -145,7 +145,7 @@ def test_run_started_router_is_stopped_too(tmp_path: Path) -> None:
     try:
         router_pid = find_child(run.pid, "router")
         find_child(run.pid, "--id", "4")
-        kids = children(run.pid)
+        kids = descendants(run.pid)
         args = cmdline(router_pid)
         port = int(args[args.index("--listen") + 1].rsplit(":", 1)[1])
         wait_checkpoint(out, run)  # the run is under way: its router really serves that port
@@ -186,7 +186,7 @@ def test_taken_port_for_the_own_router_is_a_one_line_error_before_any_process(tm
                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         started: set[int] = set()
         while run.poll() is None:
-            started |= set(children(run.pid))
+            started |= set(descendants(run.pid))
             time.sleep(0.005)
         _, err = run.communicate(timeout=60)
     assert run.returncode == 4

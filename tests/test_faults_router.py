@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 
 from tests.distributed_support import (
-    children,
+    descendants,
     new_run_id,
     reference,
     run_on_restartable_router,
@@ -43,7 +43,7 @@ def test_router_restart_during_a_lockstep_run_changes_nothing(tmp_path: Path) ->
     out = tmp_path / "out"
     with run_on_restartable_router(spec, out, new_run_id("lsrestart"), "--no-record", ports=PORTS) as (run, rtr):
         at = wait_checkpoint(out, run)
-        kids = children(run.pid)
+        kids = descendants(run.pid)
         rtr.kill()
         time.sleep(1.0)  # the fault itself: no router for a second
         rtr.restart()
@@ -69,7 +69,7 @@ def test_router_that_stays_away_ends_the_run_after_the_grace(tmp_path: Path) -> 
     run_id = new_run_id("raway")
     with run_on_restartable_router(spec, out, run_id, "--no-record", ports=PORTS) as (run, rtr):
         wait_checkpoint(out, run)
-        kids = children(run.pid)
+        kids = descendants(run.pid)
         killed_at = time.time()
         rtr.kill()
         _, err = run.communicate(timeout=120)

@@ -286,3 +286,35 @@ def test_no_agents_within_the_wait_and_divergence() -> None:
     assert stop is not None
     assert stop.exit_code == 4
     assert stop.message == "the formation diverged at tick 0 (|u| >= 1e+09 m/s); is dt too large?"
+
+
+def test_realtime_divergence_after_stale_commands_names_them_and_no_fraction_exceeds_one() -> None:
+    model = rectangle(dt=1.0, duration=10.0)
+    core, _ = started(model, "realtime")
+    for i in IDS:
+        core.on_command(i, command(0, i, (0.0, 0.0)), 0.5)
+    core.on_timer(1.0, True)  # tick 0: every command fresh
+    core.on_timer(2.0, True)  # tick 1: none came, so the four commands of tick 0 are one period late
+    core.on_timer(3.0, True)  # tick 2: two periods late
+    assert core.k == 3
+    assert core.stats.integrations == dict.fromkeys(IDS, 3)
+    assert core.stats.stale_commands == dict.fromkeys(IDS, 2)
+    assert core.stats.command_lag == {0: 4, 1: 4, 2: 4}
+    for i in IDS:  # a command of tick 2 at the wire's limit, integrated at tick 3: the run diverges there
+        core.on_command(i, command(2, i, (codec.VALUE_LIMIT, 0.0)), 3.5)
+    core.on_timer(4.0, True)
+    stop = stop_of(core)
+    assert stop is not None
+    assert core.k == 3  # tick 3 was not integrated ...
+    assert core.stats.integrations == dict.fromkeys(IDS, 3)  # ... and is no integration: 8 of 12 stale, not 12 of 12
+    assert stop.message == (
+        "the formation diverged at tick 3 (|u| >= 1e+09 m/s); 66.7 % of the commands so far were stale (8 of 12 "
+        "integrations), applied 1.5 periods late (median of the stale ones; up to 2): real time was not held, and a "
+        "loop whose commands come that late can diverge at a dt the spec allows (formation check)")
+    # lockstep keeps the old question
+    core, _ = started(rectangle(dt=1.0, duration=10.0))
+    for i in IDS:
+        core.on_command(i, command(0, i, (codec.VALUE_LIMIT, 0.0)), 0.0)
+    stop = stop_of(core)
+    assert stop is not None
+    assert stop.message.endswith("is dt too large?")

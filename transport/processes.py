@@ -10,16 +10,24 @@ Every package that starts a process or picks a port uses this module (and only t
   below Linux's default ephemeral range).
 * :func:`listening`: whether a router could not listen on a port.
 * :func:`die_with_parent`: the ``preexec_fn`` of a child that must not outlive its parent.
+* :class:`ForkedChildren`: children forked from a pre-imported parent (a *zygote*, which must
+  hold no Zenoh session and no threads of its own), each running one function, none outliving it.
 
 Standard library only.
 """
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
+import os
 import random
 import signal
 import socket
+import sys
+import time
+import traceback
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -123,13 +131,119 @@ def _prctl() -> Any:
 _PRCTL = _prctl()
 
 
-def die_with_parent() -> None:
+def die_with_parent(signum: int = signal.SIGTERM) -> None:
     """``preexec_fn`` of a child that must get SIGTERM when its parent dies (Linux's
     ``PR_SET_PDEATHSIG``: even a SIGKILLed parent, which cannot clean up, takes it along; a no-op
     elsewhere).
 
     The kernel ties the signal to the *thread* that started the child: start such children from
-    a thread that lives as long as the parent does (the main thread).
+    a thread that lives as long as the parent does (the main thread). ``signum``: the signal
+    (SIGKILL also ends a stopped child, in which a handled SIGTERM would wait until it is resumed).
     """
     if _PRCTL is not None:
-        _PRCTL(PR_SET_PDEATHSIG, signal.SIGTERM)
+        _PRCTL(PR_SET_PDEATHSIG, signum)
+
+
+PR_SET_NAME = 15
+
+
+def set_process_name(name: str) -> None:
+    """Name this process ``name`` (its first 15 bytes) where ``ps``, ``top`` and ``/proc/<pid>/comm``
+    show it (Linux; a no-op elsewhere)."""
+    if _PRCTL is not None:
+        _PRCTL(PR_SET_NAME, ctypes.c_char_p(name.encode()[:15]), 0, 0, 0)
+
+
+#: After a stop signal, how long the forked children get to leave before SIGKILL (s).
+FORKED_GRACE_S = 2.0
+
+
+class ForkedChildren:
+    """Children forked from this process, each running one function; :meth:`wait` supervises them.
+
+    For a pre-imported parent (a zygote): it imports and prepares once, then forks one child per
+    job, which skips the interpreter's start and the imports. The parent must hold no Zenoh session
+    (a session opened in a child forked after its parent opened one hangs) and run no threads of
+    its own. None outlives the parent: each child asks for SIGKILL when the parent dies
+    (:func:`die_with_parent`, also after a SIGKILL of the parent: its children write nothing that
+    an orderly stop would finish), and the parent forwards SIGINT/SIGTERM to them
+    (with SIGCONT, for a stopped one), then SIGKILLs those still there :data:`FORKED_GRACE_S` later.
+    """
+
+    def __init__(self) -> None:
+        self.pids: dict[int, str] = {}  # pid -> name, of the children not reaped yet
+        self.codes: dict[str, int] = {}  # name -> exit code (negative: killed by that signal)
+        self._signal: int | None = None
+        self._previous = {s: signal.signal(s, self._on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+
+    def _on_signal(self, signum: int, _frame: Any) -> None:
+        self._signal = signum
+
+    def fork(self, name: str, run: Callable[[], int]) -> int:
+        """Fork a child named ``name`` (:func:`set_process_name`) that exits with ``run()``'s code;
+        returns its pid. In the child, SIGINT and SIGTERM get their default handlers back; an
+        exception ``run`` raises is printed and exits 1."""
+        parent = os.getpid()
+        sys.stdout.flush()
+        sys.stderr.flush()
+        pid = os.fork()
+        if pid:
+            self.pids[pid] = name
+            return pid
+        code = 1
+        try:
+            signal.signal(signal.SIGINT, signal.default_int_handler)
+            signal.signal(signal.SIGTERM, signal.SIG_DFL)
+            die_with_parent(signal.SIGKILL)  # (the parent is gone: nothing is left to shut down in order)
+            if os.getppid() != parent:  # the parent died before the request took effect
+                os._exit(1)
+            set_process_name(name)
+            code = run()
+        except SystemExit as err:
+            code = err.code if isinstance(err.code, int) else 1
+        except KeyboardInterrupt:
+            code = 128 + signal.SIGINT
+        except BaseException:  # (whatever it is, the child must not return into the parent's code)
+            traceback.print_exc()
+            code = 1
+        finally:
+            with contextlib.suppress(Exception):
+                sys.stdout.flush()
+                sys.stderr.flush()
+            os._exit(code)
+
+    def wait(self) -> int:
+        """Wait until every child has exited; returns 0 if each exited 0, else the first non-zero
+        code (128 + N for one killed by signal N). A stop signal that arrives meanwhile is forwarded
+        (see the class docstring)."""
+        forwarded: int | None = None
+        kill_at = float("inf")
+        while self.pids:
+            if self._signal is not None and forwarded is None:
+                forwarded = self._signal
+                for pid in self.pids:
+                    with contextlib.suppress(ProcessLookupError):
+                        os.kill(pid, forwarded)
+                        os.kill(pid, signal.SIGCONT)
+                kill_at = time.monotonic() + FORKED_GRACE_S
+            if time.monotonic() >= kill_at:
+                for pid in self.pids:
+                    with contextlib.suppress(ProcessLookupError):
+                        os.kill(pid, signal.SIGKILL)
+                kill_at = float("inf")
+            try:
+                pid, status = os.waitpid(-1, os.WNOHANG)
+            except ChildProcessError:
+                break
+            if pid == 0:
+                time.sleep(0.02)
+                continue
+            name = self.pids.pop(pid, None)
+            if name is not None:
+                self.codes[name] = os.waitstatus_to_exitcode(status)
+        for signum, handler in self._previous.items():
+            signal.signal(signum, handler)
+        failed = [c for c in self.codes.values() if c != 0]
+        if not failed:
+            return 0
+        return failed[0] if failed[0] > 0 else 128 - failed[0]

@@ -1,0 +1,86 @@
+"""A real-time run says when real time was not held: ``timing.realtime_held``, the verdict sentence,
+the ``real time not held:`` line of ``formation run`` and ``formation coordinator``, and
+fractions that stay within 0-1 with their denominators.
+
+The overloaded run is overloaded by construction, not by luck: at dt = 0.1 ms a command cannot
+make the next integration instant, since a message's trip from one Python process to another
+through a router alone takes longer than that (about 0.3 ms on loopback, docs/distributed.md),
+and an agent needs its truth to arrive before it can answer it. So nearly every command is stale
+on any machine; the test asserts only "more than 1 %".
+"""
+
+from __future__ import annotations
+
+import subprocess
+from pathlib import Path
+
+from tests.distributed_support import formation, new_run_id, router, summary, write_spec
+
+PORTS = (20400, 20799)  # this file's loopback range
+DT_OVERLOADED = 1e-4  # s
+TICKS = 1000
+
+
+def overloaded_spec(tmp: Path) -> Path:
+    """The rectangle at dt = :data:`DT_OVERLOADED` for :data:`TICKS` ticks."""
+    return write_spec(tmp, "rectangle_2d", ticks=TICKS, run={"dt": DT_OVERLOADED, "duration": TICKS * DT_OVERLOADED})
+
+
+def check_timing(out: Path, ticks: int) -> dict[str, object]:
+    s = summary(out)
+    t = s["timing"]
+    assert s["completed"] is True
+    assert t["realtime_held"] is False
+    assert t["integrations"] == 4 * ticks  # each of the 4 agents integrated once per tick
+    assert 0 < t["stale_commands"] <= t["integrations"]
+    assert t["stale_command_fraction"] == t["stale_commands"] / t["integrations"]
+    assert t["stale_command_fraction"] > 0.01
+    assert 0 <= t["lost_readings"] <= t["readings"]
+    assert t["lost_reading_fraction"] == t["lost_readings"] / t["readings"]
+    for agent in s["agents"].values():
+        assert 0 <= agent["stale_command_fraction"] <= 1
+        assert 0 <= agent["lost_reading_fraction"] <= 1
+    verdict = t["realtime_verdict"]
+    assert isinstance(verdict, str)
+    assert verdict.startswith("real time not held: ")
+    stale_pct = f"{100 * t['stale_command_fraction']:.1f} % of the commands were stale"
+    lost_pct = f"{100 * t['lost_reading_fraction']:.1f} % of the readings lost"
+    assert stale_pct in verdict
+    assert lost_pct in verdict
+    assert f"{t['stale_commands']} of {t['integrations']} integrations" in verdict
+    assert f"{t['processes']} processes of the run on this host's {t['cores']} cores" in verdict
+    return t
+
+
+def test_an_overloaded_run_says_real_time_was_not_held(tmp_path: Path) -> None:
+    spec = overloaded_spec(tmp_path)
+    out = tmp_path / "out"
+    done = subprocess.run(formation("run", str(spec), "--out", str(out), "--mode", "realtime", "--no-record",
+                                    "--quiet"), capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    t = check_timing(out, TICKS)
+    assert t["processes"] == 5  # the coordinator and 4 agents on this host (no recorder)
+    lines = done.stderr.strip().splitlines()
+    assert lines[-1] == t["realtime_verdict"]  # the run's last line, once
+    assert sum(line.startswith("real time not held:") for line in lines) == 1
+
+
+def test_the_coordinator_piece_ends_with_the_line_and_lockstep_has_none(tmp_path: Path) -> None:
+    spec = overloaded_spec(tmp_path)
+    with router(PORTS) as endpoint:
+        for mode in ("realtime", "lockstep"):
+            run_id = new_run_id("verdict")
+            out = tmp_path / mode
+            agents = subprocess.Popen(formation("agents", str(spec), "--connect", endpoint, "--run-id", run_id,
+                                                "--no-record"), stderr=subprocess.PIPE, text=True)
+            done = subprocess.run(formation("coordinator", str(spec), "--out", str(out), "--connect", endpoint,
+                                            "--run-id", run_id, "--mode", mode, "--quiet"),
+                                  capture_output=True, text=True, timeout=300)
+            agents.communicate(timeout=60)
+            assert done.returncode == 0, done.stderr
+            if mode == "realtime":
+                t = check_timing(out, TICKS)
+                assert done.stderr.strip().splitlines()[-1] == t["realtime_verdict"]
+            else:
+                assert "real time" not in done.stderr
+                assert "timing" not in summary(out)
