@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import subprocess
 from pathlib import Path
+from typing import Any
 
 from tests.distributed_support import formation, new_run_id, router, summary, write_spec
 
@@ -26,9 +27,9 @@ def overloaded_spec(tmp: Path) -> Path:
     return write_spec(tmp, "rectangle_2d", ticks=TICKS, run={"dt": DT_OVERLOADED, "duration": TICKS * DT_OVERLOADED})
 
 
-def check_timing(out: Path, ticks: int) -> dict[str, object]:
+def check_timing(out: Path, ticks: int) -> dict[str, Any]:
     s = summary(out)
-    t = s["timing"]
+    t: dict[str, Any] = s["timing"]
     assert s["completed"] is True
     assert t["realtime_held"] is False
     assert t["integrations"] == 4 * ticks  # each of the 4 agents integrated once per tick
