@@ -11,6 +11,7 @@ neighbour declares its subscriptions before its queryable, so it then hears this
 from __future__ import annotations
 
 import gc
+import math
 import signal
 import sys
 import threading
@@ -35,9 +36,10 @@ if TYPE_CHECKING:
 HOUSEKEEPING_S = 0.1
 #: Timeout of one discovery ping or recovery query (s).
 QUERY_TIMEOUT_S = 1.0
-#: Depth of the truth's ring channel: when it is full the oldest truth is dropped, and the reader
-#: takes the newest one there is, so no truth a newer one superseded is ever worked on.
-TRUTH_RING = 4
+#: Depth of the truth's ring channel (when it is full the oldest sample is dropped). Its reader
+#: takes every truth waiting, newest first, so that none a newer one superseded is worked on; a
+#: flood of garbage on the key fills it (a valid truth lost there is re-sent in lockstep).
+TRUTH_RING = 256
 
 
 @dataclass(frozen=True)
@@ -65,9 +67,10 @@ class AgentProcess:
                               wait_coordinator_s=config.wait_coordinator_s, telemetry=telemetry)
         self.lock = threading.Lock()
         self.turns = Turns(self.core, self.lock, self._dispatch, lambda: router_reachable(session), HOUSEKEEPING_S)
+        #: notified (under the lock) after every dispatch: the truth thread waits on it for the sampling
+        #: instant of a real-time round (a round that completes in a position's callback ends the wait)
+        self.sampled = threading.Condition(self.lock)
         self.exit: Exit | None = None
-        #: truths dropped unread because a newer one was already there (the truth thread's count)
-        self.superseded_truths = 0
         #: set (under the lock) when :meth:`run` is over: the caller closes the session next, and a
         #: callback still in flight must not put on it ("session closed", printed by zenoh-python)
         self.closed = False
@@ -89,6 +92,7 @@ class AgentProcess:
                 self.exit = out
                 self.turns.wake.set()
         self.turns.moved()
+        self.sampled.notify()
 
     def _feed(self, handler: Any, *args: Any) -> None:
         with self.lock:
@@ -98,26 +102,55 @@ class AgentProcess:
     # nothing: a sample that completes no tick does not move the core's deadline either.
 
     def _read_truths(self, subscriber: Any) -> None:
-        """The truth thread: block on the truth's ring channel, take the newest truth there is (the
-        older ones, superseded, are dropped unread: :attr:`superseded_truths`) and hand it to the core.
-        Ends when the session closes."""
+        """The truth thread: block on the truth's ring channel, take every truth waiting there and hand
+        them to the core newest first, so that a truth a newer one superseded costs only its decoding
+        (the core drops it: ``stats.superseded_truths``). In real time it then waits, here, for the
+        round's sampling instant (:meth:`_await_sampling`), so no other thread wakes for it. Ends when
+        the session closes."""
         import zenoh
 
-        recv, try_recv, on_truth = subscriber.recv, subscriber.try_recv, self._on_truth
+        recv, try_recv, core = subscriber.recv, subscriber.try_recv, self.core
+        waiting: list[zenoh.Sample] = []
         while True:
             try:
-                sample = recv()
+                batch = waiting or [recv()]
                 while (newer := try_recv()) is not None:
-                    sample = newer
-                    self.superseded_truths += 1
+                    batch.append(newer)
             except zenoh.ZError:
                 return
-            on_truth(sample)
+            payloads = [sample.payload.to_bytes() for sample in reversed(batch)]
+            with self.lock:
+                now = time.perf_counter()
+                for data in payloads:
+                    self._dispatch(core.on_truth(data, now))
+            waiting = self._await_sampling(try_recv) if core.samples_at_instant else []
 
     def _on_truth(self, sample: zenoh.Sample) -> None:
         data = sample.payload.to_bytes()
         with self.lock:
             self._dispatch(self.core.on_truth(data, time.perf_counter()))
+
+    def _await_sampling(self, try_recv: Any) -> list[zenoh.Sample]:
+        """Real time: wait until the round of the truth just handed in is sampled, by a position's
+        callback (every reading in) or here at its instant. Truths that came meanwhile supersede the
+        round: they are returned with it unsampled, for the caller to hand in next (else [])."""
+        core, lock = self.core, self.lock
+        self.turns.deadlines = False  # (this thread keeps them: the main thread wakes only for housekeeping)
+        with lock:
+            while (deadline := core.next_deadline()) != math.inf and not self.closed:
+                left = deadline - time.perf_counter()
+                if left > 0:
+                    self.sampled.wait(left)
+                    continue
+                lock.release()  # (the channel needs no lock of ours; keep the hold short)
+                try:
+                    newer = try_recv()
+                finally:
+                    lock.acquire()
+                if newer is not None:
+                    return [newer]
+                self._dispatch(core.on_deadline(time.perf_counter()))
+        return []
 
     def _on_position(self, slot: int, sample: zenoh.Sample) -> None:
         data = sample.payload.to_bytes()

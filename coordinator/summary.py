@@ -135,6 +135,7 @@ def realtime_tables(ids: Sequence[int], reports: dict[int, Report], command_late
             "readings": readings,
             "lost_reading_fraction": _fraction(r.lost_readings, readings),
             "overruns": int(r.stats.get("overruns", 0) or 0),
+            "superseded_truths": int(r.stats.get("superseded_truths", 0) or 0),
             "stale_commands": stale_commands.get(i, 0),
             "stale_command_fraction": _fraction(stale_commands.get(i, 0), integrated.get(i, 0)),
         }

@@ -110,6 +110,7 @@ class AgentStats:
     rounds: int = 0
     stale: int = 0  # real time: readings taken from a sample older than wanted
     skipped: int = 0  # real time: ticks whose sampling instant never came (superseded by the next truth)
+    superseded_truths: int = 0  # real time: truths that came after a newer one (the shell hands them in newest first)
     readings: int = 0  # readings taken (rounds x neighbours)
     truth_latency_ms: Samples = field(default_factory=Samples)
     reading_age_ms: Samples = field(default_factory=Samples)
@@ -157,6 +158,17 @@ class LockstepRounds:
         self.waiting = False
         self.recover_at = math.inf
         self.backoff = RECOVER_AFTER_S
+
+    #: the shell need not wait for a sampling instant after a truth (the round completes on the samples)
+    instant = False
+
+    def older_truth(self, core: AgentCore, k: int) -> None:
+        """Truth ``k`` came again (the coordinator missed our command, or a neighbour our position):
+        publish them again."""
+        if k == core.newest:
+            core.out.append(Publish("position", core.history[k]))
+            if k == core.last_command_tick and core.last_command is not None:
+                core.out.append(Publish("command", core.last_command))
 
     def start(self, core: AgentCore, k: int, now: float) -> None:
         self.tick, self.need, self.waiting = k, max(k - core.tau, 0), True
@@ -216,6 +228,13 @@ class RealtimeRounds:
         self.open = False
         self.opened_at = 0.0
         self.sample_at = math.inf
+
+    #: the round of a truth is sampled at an instant (the shell's truth thread waits for it)
+    instant = True
+
+    def older_truth(self, core: AgentCore, k: int) -> None:
+        """Truth ``k`` came after a newer one (the shell hands a batch in newest first): nothing to do."""
+        core.stats.superseded_truths += 1
 
     def start(self, core: AgentCore, k: int, now: float) -> None:
         """Tick ``k``'s truth arrived at ``now`` (monotonic)."""
@@ -334,6 +353,11 @@ class AgentCore:
     def mode(self) -> Mode | None:
         return None if self.rounds is None else self.rounds.mode
 
+    @property
+    def samples_at_instant(self) -> bool:
+        """Whether a round is sampled at an instant after its truth (real time), so the shell waits for it."""
+        return self.rounds is not None and self.rounds.instant
+
     def _take(self) -> list[Output]:
         out, self.out = self.out, []
         return out
@@ -360,11 +384,8 @@ class AgentCore:
         if k > self.ticks or not self.newest - window <= k <= self.newest + window:
             self.stats.rejected += 1
             return []
-        if k <= self.newest:  # lockstep: the coordinator re-sent, it missed our command (or a neighbour our position)
-            if rounds.mode == "lockstep" and k == self.newest:
-                self.out.append(Publish("position", self.history[k]))
-                if k == self.last_command_tick and self.last_command is not None:
-                    self.out.append(Publish("command", self.last_command))
+        if k <= self.newest:  # a re-sent truth (lockstep), or one a newer truth superseded (real time)
+            rounds.older_truth(self, k)
             return self._take()
         if rounds.mode == "realtime":
             self.truth_latency_ms = 1e3 * (now + self.wall_offset - msg.sent)
@@ -567,6 +588,7 @@ class AgentCore:
         stats: dict[str, Any] = {
             "rounds": s.rounds, "retries": s.retries, "recovered": s.recovered,
             "refused_queries": s.refused_queries, "stale": s.stale, "overruns": s.skipped, "readings": s.readings,
+            "superseded_truths": s.superseded_truths,
         }
         if self.mode == "realtime":
             for name in ("truth_latency_ms", "reading_age_ms", "sample_wait_ms"):

@@ -36,6 +36,9 @@ class Turns:
         self.signals: list[int] = []
         self.sleep_until = 0.0
         self.full_at = 0.0  # the next full turn (monotonic s)
+        #: whether this thread keeps the core's deadlines (False: another thread waits for them, and
+        #: this one wakes only for the full turns, signals and :meth:`wake`)
+        self.deadlines = True
 
     def signal(self, signum: int) -> None:
         """A signal arrived (from a signal handler): the next turn hands it to the core."""
@@ -45,7 +48,7 @@ class Turns:
     def moved(self) -> None:
         """Call after a callback's dispatch (lock held): wake the main thread if the core's deadline
         is now earlier than its sleep."""
-        if self.core.next_deadline() < self.sleep_until:
+        if self.deadlines and self.core.next_deadline() < self.sleep_until:
             self.wake.set()
 
     def turn(self, done: Callable[[], bool]) -> bool:
@@ -61,9 +64,9 @@ class Turns:
             if full:
                 self.dispatch(core.on_timer(now, up))
                 self.full_at = now + self.period_s
-            elif now >= core.next_deadline():
+            elif self.deadlines and now >= core.next_deadline():
                 self.dispatch(core.on_deadline(now))
-            self.sleep_until = min(core.next_deadline(), self.full_at)
+            self.sleep_until = min(core.next_deadline(), self.full_at) if self.deadlines else self.full_at
             self.wake.clear()
         if not done():
             self.wake.wait(max(0.0, self.sleep_until - time.perf_counter()))
