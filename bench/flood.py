@@ -55,8 +55,8 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "bench"))
 sys.path.insert(0, str(ROOT))
 
-from realtime import Watch, descendants  # noqa: E402
 from soak import sigterm_as_interrupt, stop_run  # noqa: E402
+from watch import Watch, descendants  # noqa: E402
 
 from coordinator.launcher import new_run_id  # noqa: E402
 from formation.errors import SpecError  # noqa: E402

@@ -1,29 +1,31 @@
 #!/usr/bin/env python3
-"""Real time at dt = 0.01: how many commands miss the coordinator's instant, how many readings are lost.
+"""Real time at dt = 0.01 s against its floor, the minimal push pattern, in interleaved pairs.
 
-Usage::
+Usage (one command; the defaults are the issue's "must show" set)::
 
-    python bench/realtime.py [--agents 4,10,20] [--repeat 3] [--seconds 10] [--hogs 0,2] [--json FILE]
+    python bench/realtime.py [--agents 20,10,4] [--hogs 0,2] [--pairs 5] [--seconds 15]
+                             [--own-router] [--overloaded 40] [--json FILE]
 
-For every size and load (``--hogs``: that many busy-looping processes beside the run), in the same
-run and interleaved (the machine drifts), best and median of ``--repeat`` runs:
+For every size and load (``--hogs``: that many busy loops at the same priority beside the run;
+4 agents is the paper's rectangle, which runs under the hogs; more is the ring of
+``bench/formations.py``, agent i sensing i +- 1 and i +- 2), ``--pairs`` times, one after the other:
 
-* ``emulator``: ``formation run SPEC --mode realtime --no-record``: the stale-command fraction
-  (``timing.stale_command_fraction``: commands that missed the coordinator's integration instant,
-  applied one period late), the lost-reading fraction (``timing.lost_reading_fraction``: readings
-  with nothing new at the agent's sampling instant, held), message latency and reading ages, and
-  how far from the target it ends compared with the reference simulator on the same spec;
-* ``pattern``: ``bench/zenoh_pattern.py --design push --realtime 0.01`` on the spec's graph: the
-  bare pattern (no numpy, no validation) run against the wall clock with the same rules (the
-  coordinator integrates every dt with each agent's newest command; an agent samples when its
-  neighbours' positions are in or half a period after its truth arrived).
+* ``pattern``: ``bench/realtime_pattern.py`` on the spec's own graph, the router in the
+  coordinator's process (``--own-router`` adds a second pattern run with the router in its own
+  process): the floor, what this machine can do with Zenoh and the same timing rules;
+* ``emulator``: ``formation run SPEC --mode realtime --no-record --quiet``.
 
-Where the period goes (emulator runs): CPU per tick of each kind of process (ms), the time the
-processes spent runnable but waiting for a core (run-queue wait per tick, ``/proc/<pid>/schedstat``),
-and the number of runnable processes (``procs_running`` of ``/proc/stat``, sampled every 20 ms);
-and, for every run, the share of the machine's CPU time a hypervisor stole (``steal`` of
-``/proc/stat``): on a shared VM it swings from 0 to 40 % within an hour, and the figures with it.
-Specs: the paper's rectangle for 4 agents, triangulated strips (``bench/formations.py``) otherwise.
+Each gives the stale-command fraction (integrations that used a command older than the tick) and
+the lost-reading fraction (readings with nothing new at the sampling instant); the emulator also
+whether it diverged or converged, its command lag, start-up and whether it held real time
+(``timing.realtime_held``). Per size it reports min / median / max over the pairs and the
+issue's criteria: in each pair, emulator stale <= max(1.5 x pattern, pattern + 2 points); the
+medians within max(1.5 x, + 1 point); no run diverged. ``--overloaded N`` (0: none) ends with
+one run of N agents, which must print ``real time not held:`` and say ``realtime_held: false``.
+
+The machine's state comes with every run: the share of CPU time a hypervisor stole
+(``/proc/stat``) and the load average. ``--json FILE`` writes the document (:mod:`record`);
+``markdown(doc)`` renders it for docs/performance.md.
 """
 
 from __future__ import annotations
@@ -31,283 +33,239 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
+import re
 import statistics
 import subprocess
 import sys
 import tempfile
-import threading
 import time
 from pathlib import Path
 from typing import Any
 
+import record
+from formations import ring_spec
+
+from coordinator.steal import cpu_time, stolen_since
+from formation.model import compile_model
+from formation.spec import load_spec
+
 ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT / "bench"))
-sys.path.insert(0, str(ROOT))
-
-from lockstep import (  # noqa: E402
-    cpu_model,
-    graph_file,
-    int_list,
-    machine_record,
-    positive,
-    spec_for,
-    stolen,
-    stolen_range,
-)
-
-from coordinator.steal import cpu_time, stolen_since  # noqa: E402
-from formation.analysis import analyse  # noqa: E402
-from formation.metrics import target_errors  # noqa: E402
-from formation.model import compile_model  # noqa: E402
-from formation.reference import simulate  # noqa: E402
-from formation.spec import load_spec  # noqa: E402
-
 DT = 0.01
-HZ = os.sysconf("SC_CLK_TCK")
 
 
-def descendants(pid: int) -> list[int]:
-    out, todo = [], [pid]
-    while todo:
-        p = todo.pop()
-        try:
-            kids = [int(x) for t in os.listdir(f"/proc/{p}/task")
-                    for x in Path(f"/proc/{p}/task/{t}/children").read_text().split()]
-        except OSError:
-            continue
-        out += kids
-        todo += kids
-    return out
-
-
-def role(pid: int) -> str | None:
+def int_list(parser: argparse.ArgumentParser, flag: str, text: str, low: int) -> list[int]:
+    """``text`` as comma-separated integers of at least ``low``; else a one-line error naming ``flag`` (exit 2)."""
     try:
-        args = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
-    except OSError:
-        return None
-    for name in (b"router", b"coordinator", b"recorder"):
-        if name in args:
-            return name.decode()
-    return "agent" if b"agent" in args or b"--id" in args else None
+        values = [int(x) for x in text.split(",")]
+    except ValueError:
+        values = []
+    if not values or min(values) < low:
+        parser.error(f"{flag}: expected comma-separated integers >= {low}, got {text!r}")
+    return values
 
 
-def cpu_and_wait(pid: int) -> tuple[float, float]:
-    """(CPU s, run-queue wait s) of a process so far."""
-    try:
-        stat = Path(f"/proc/{pid}/stat").read_text()
-        fields = stat[stat.rfind(")") + 2:].split()
-        cpu = (int(fields[11]) + int(fields[12])) / HZ
-        wait = sum(int(Path(f"/proc/{pid}/task/{t}/schedstat").read_text().split()[1])
-                   for t in os.listdir(f"/proc/{pid}/task")) * 1e-9
-    except (OSError, IndexError):
-        return 0.0, 0.0
-    return cpu, wait
+def spec_for(n: int, ticks: int, tmp: Path) -> Path:
+    """The rectangle (4 agents) or the ring of ``n`` agents, ``ticks`` periods of :data:`DT`."""
+    path = tmp / f"realtime_{n}.toml"
+    if n == 4:
+        text = (ROOT / "specs" / "rectangle_2d.toml").read_text()
+        text = re.sub(r"(?m)^duration = .*$", f"duration = {ticks * DT!r}", text)
+    else:
+        text = ring_spec(n, ticks, DT)
+    path.write_text(text)
+    return path
 
 
-def procs_running() -> int:
-    for line in Path("/proc/stat").read_text().splitlines():
-        if line.startswith("procs_running"):
-            return int(line.split()[1])
-    return 0
-
-
-#: Watch: the run's processes are read every this many 20 ms samples of the runnable count. Reading
-#: every thread of every process every 20 ms cost this watcher 1.97 ms of CPU per tick of a 10-agent
-#: run (0.31 ms now), taken from the run it watched; the bare pattern, not watched, had it to itself.
-PROCESS_EVERY = 25
-
-
-class Watch:
-    """Samples the children of ``pid``: the runnable count every 20 ms, each process's CPU and
-    run-queue wait every 0.5 s (:data:`PROCESS_EVERY`).
-
-    The rates are taken over the middle half of the run's wall time, so start-up (interpreter,
-    imports, session, discovery: about 0.3 s of CPU per process) and the end are left out. Counted
-    in, as this script did before, they added about 0.2 ms per tick to each agent of a 1 000-tick
-    run.
-    """
-
-    def __init__(self, pid: int) -> None:
-        self.pid = pid
-        self.samples: dict[int, list[tuple[float, float, float]]] = {}  # pid -> (time, cpu s, wait s)
-        self.roles: dict[int, str] = {}
-        self.running: list[tuple[float, int]] = []
-        self.own_cpu_rate = 0.0  # this watcher's own CPU, s per s
-        self.done = threading.Event()
-        self.thread = threading.Thread(target=self._run, daemon=True)
-        self.thread.start()
-
-    def _run(self) -> None:
-        turn = 0
-        started, cpu0 = time.monotonic(), time.thread_time()
-        while not self.done.wait(0.02):
-            self.own_cpu_rate = (time.thread_time() - cpu0) / max(time.monotonic() - started, 1e-9)
-            now = time.monotonic()
-            self.running.append((now, procs_running()))
-            turn += 1
-            if turn % PROCESS_EVERY:
-                continue
-            for pid in descendants(self.pid):
-                r = self.roles.get(pid) or role(pid)
-                if r is not None:
-                    self.roles[pid] = r
-                    cpu, wait = cpu_and_wait(pid)
-                    self.samples.setdefault(pid, []).append((now, cpu, wait))
-
-    def stop(self) -> dict[str, Any]:
-        """CPU per role and the summed run-queue wait, in s per s of wall time over the middle half
-        (``cpu_rate``, ``runqueue_wait_rate``), and each role's CPU s over the processes' lives (``cpu_s``)."""
-        self.done.set()
-        self.thread.join()
-        cpu_s: dict[str, float] = {}
-        for pid, series in self.samples.items():
-            cpu_s[self.roles[pid]] = cpu_s.get(self.roles[pid], 0.0) + series[-1][1]
-        times = [t for series in self.samples.values() for t, _, _ in series]
-        if not times:
-            return {"cpu_rate": {}, "count": {}, "runqueue_wait_rate": 0.0, "procs_running_mean": 0.0,
-                    "procs_running_max": 0, "cpu_s": cpu_s, "watch_cpu_rate": self.own_cpu_rate}
-        first, last = min(times), max(times)
-        lo, hi = first + 0.25 * (last - first), first + 0.75 * (last - first)
-        cpu_rate: dict[str, float] = {}
-        count: dict[str, int] = {}
-        wait_rate = 0.0
-        for pid, series in self.samples.items():
-            mid = [x for x in series if lo <= x[0] <= hi]
-            if len(mid) < 2 or mid[-1][0] <= mid[0][0]:
-                continue
-            span = mid[-1][0] - mid[0][0]
-            r = self.roles[pid]
-            cpu_rate[r] = cpu_rate.get(r, 0.0) + (mid[-1][1] - mid[0][1]) / span
-            count[r] = count.get(r, 0) + 1
-            wait_rate += (mid[-1][2] - mid[0][2]) / span
-        running = [n for t, n in self.running if lo <= t <= hi] or [0]
-        return {"cpu_rate": cpu_rate, "count": count, "runqueue_wait_rate": wait_rate,
-                "procs_running_mean": statistics.mean(running), "procs_running_max": max(running), "cpu_s": cpu_s,
-                "watch_cpu_rate": self.own_cpu_rate}
+def graph_file(spec: Path) -> Path:
+    """The spec's neighbour lists (0-based, ascending id order) as JSON, for ``realtime_pattern.py --graph``."""
+    model = compile_model(load_spec(spec))
+    lists = [[int(j) for j in model.slot_index[i][model.slot_valid[i]]] for i in range(model.n)]
+    path = spec.with_suffix(".graph.json")
+    path.write_text(json.dumps(lists))
+    return path
 
 
 def emulator(spec: Path, out: Path) -> dict[str, Any]:
     before = cpu_time()
-    proc = subprocess.Popen([sys.executable, "-m", "formation", "run", str(spec), "--out", str(out), "--mode",
-                             "realtime", "--no-record", "--quiet"], stderr=subprocess.PIPE, text=True)
-    watch = Watch(proc.pid)
-    _, err = proc.communicate(timeout=1800)
-    where = watch.stop()
+    done = subprocess.run([sys.executable, "-m", "formation", "run", str(spec), "--out", str(out), "--mode",
+                           "realtime", "--no-record", "--quiet"], capture_output=True, text=True, timeout=1800,
+                          check=False)
     steal = stolen_since(before)
-    if proc.returncode != 0:
-        raise RuntimeError(f"formation run failed ({proc.returncode}): {err.strip()[-400:]}")
-    s: dict[str, Any] = json.loads((out / "summary.json").read_text())
-    return {"stale": s["timing"]["stale_command_fraction"], "lost": s["timing"]["lost_reading_fraction"],
-            "latency_ms": s["latency_ms"], "reading_age_ms": s["timing"]["reading_age_ms"],
-            "final_target_error": s["final_target_error"],
-            "cpu_ms_per_tick": {r: 1e3 * DT * v for r, v in where["cpu_rate"].items()},
-            "processes": where["count"],
-            "runqueue_wait_ms_per_tick": 1e3 * DT * where["runqueue_wait_rate"],
-            "watch_cpu_ms_per_tick": 1e3 * DT * where["watch_cpu_rate"],
-            "procs_running": (where["procs_running_mean"], where["procs_running_max"]), "steal": steal}
+    path = out / "summary.json"
+    if not path.exists():
+        raise RuntimeError(f"formation run failed ({done.returncode}): {done.stderr.strip()[-400:]}")
+    s: dict[str, Any] = json.loads(path.read_text())
+    t = s["timing"]
+    lines = done.stderr.strip().splitlines()
+    return {"stale": t["stale_command_fraction"], "lost": t["lost_reading_fraction"],
+            "stale_commands": t["stale_commands"], "integrations": t["integrations"],
+            "held": t["realtime_held"], "not_held_line": bool(lines) and lines[-1].startswith("real time not held:"),
+            "diverged": s["status"] == "error" and "diverged" in (s["error"] or ""),
+            "diverged_at": s["ticks"] if s["status"] == "error" else None,
+            "converged": bool(s["converged"]), "command_lag_periods": t["command_lag_periods"],
+            "command_latency_ms": s["command_latency_ms"], "startup_s": s["startup_s"],
+            "overruns": sum((a or {}).get("overruns", 0) for a in s["agents"].values()),
+            "superseded_truths": sum((a or {}).get("superseded_truths", 0) for a in s["agents"].values()),
+            "exit_code": done.returncode, "steal": steal, "load": os.getloadavg()[0]}
 
 
-def pattern(n: int, ticks: int, graph: Path) -> dict[str, Any]:
+def pattern(graph: Path, ticks: int, router: str) -> dict[str, Any]:
     before = cpu_time()
-    done = subprocess.run([sys.executable, str(ROOT / "bench" / "zenoh_pattern.py"), "--agents", str(n), "--ticks",
-                           str(ticks), "--design", "push", "--realtime", str(DT), "--graph", str(graph)],
+    done = subprocess.run([sys.executable, str(ROOT / "bench" / "realtime_pattern.py"), "--graph", str(graph),
+                           "--ticks", str(ticks), "--dt", str(DT), "--router", router],
                           capture_output=True, text=True, timeout=1800, check=False)
     lines = [ln for ln in done.stdout.splitlines() if ln.startswith("{")]
-    if not lines:
-        raise RuntimeError(f"zenoh_pattern failed ({done.returncode}): {done.stderr.strip()[-400:]}")
+    if done.returncode != 0 or not lines:
+        raise RuntimeError(f"realtime_pattern failed ({done.returncode}): {done.stderr.strip()[-400:]}")
     r: dict[str, Any] = json.loads(lines[-1])
     return {"stale": r["stale_command_fraction"], "lost": r["lost_reading_fraction"],
-            "latency_ms": r["command_latency_ms"], "steal": stolen_since(before)}
+            "command_latency_ms": r["command_latency_ms"], "startup_s": r["startup_s"],
+            "steal": stolen_since(before), "load": os.getloadavg()[0]}
 
 
 def hogs(count: int) -> list[subprocess.Popen[bytes]]:
     return [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(count)]
 
 
-def main() -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0] if __doc__ else None)
-    parser.add_argument("--agents", default="4,10,20")
-    parser.add_argument("--repeat", type=int, default=3)
-    parser.add_argument("--seconds", type=float, default=10.0, help="simulated (= wall) seconds per run")
-    parser.add_argument("--hogs", default="0,2", help="loads to run under: busy-looping processes beside the run")
-    parser.add_argument("--json", metavar="FILE")
-    args = parser.parse_args()
-    sizes = int_list(parser, "--agents", args.agents, 3)  # (the strip has at least 3 agents)
-    loads = int_list(parser, "--hogs", args.hogs, 0)
-    positive(parser, "--repeat", args.repeat)
-    positive(parser, "--seconds", args.seconds, DT)
+def within(emulator_value: float, pattern_value: float, factor: float, points: float) -> bool:
+    """The issue's criterion: ``emulator <= max(factor x pattern, pattern + points)`` (fractions)."""
+    return emulator_value <= max(factor * pattern_value, pattern_value + points)
+
+
+def judge(runs: list[dict[str, Any]]) -> dict[str, Any]:
+    """The criteria over the pairs of one size and load (fractions; the pattern with its router in
+    the coordinator's process is the floor)."""
+    pairs = [(x["emulator"], x["pattern"]) for x in runs]
+    both = ("stale", "lost")
+    each = {key: sum(within(e[key], p[key], 1.5, 0.02) for e, p in pairs) for key in both}
+    med = {key: within(statistics.median(e[key] for e, _ in pairs), statistics.median(p[key] for _, p in pairs),
+                       1.5, 0.01) for key in both}
+    return {"pairs": len(pairs), "each_within": each, "median_within": med,
+            "diverged": sum(e["diverged"] for e, _ in pairs), "converged": sum(e["converged"] for e, _ in pairs),
+            "held": sum(e["held"] for e, _ in pairs)}
+
+
+def run_case(n: int, load: int, args: argparse.Namespace, tmp: Path) -> dict[str, Any]:
     ticks = round(args.seconds / DT)
-    results: dict[str, Any] = {}
+    spec = spec_for(n, ticks, tmp)
+    graph = graph_file(spec)
+    runs: list[dict[str, Any]] = []
+    for r in range(args.pairs):
+        busy = hogs(load)
+        try:
+            run = {"pattern": pattern(graph, ticks, "coordinator")}
+            if args.own_router:
+                run["pattern_own_router"] = pattern(graph, ticks, "own")
+            run["emulator"] = emulator(spec, tmp / f"out-{n}-{load}-{r}")
+        finally:
+            for h in busy:
+                h.kill()
+                h.wait()
+        runs.append(run)
+        e, p = run["emulator"], run["pattern"]
+        own = run.get("pattern_own_router")
+        print(f"  n={n:3d} hogs={load} pair {r + 1}: emulator stale {100 * e['stale']:6.2f} % lost "
+              f"{100 * e['lost']:6.2f} %{' DIVERGED at tick ' + str(e['diverged_at']) if e['diverged'] else ''}"
+              f"   pattern stale {100 * p['stale']:6.2f} % lost {100 * p['lost']:6.2f} %"
+              + (f"   (own router {100 * own['stale']:.2f} / {100 * own['lost']:.2f} %)" if own else "")
+              + f"   start-up {e['startup_s']:.2f} s   load {e['load']:.1f}   steal {record_steal(e['steal'])}",
+              flush=True)
+    return {"agents": n, "hogs": load, "ticks": ticks, "runs": runs, "judged": judge(runs)}
+
+
+def record_steal(fraction: float | None) -> str:
+    return "n/a" if fraction is None else f"{100 * fraction:.1f} %"
+
+
+def overloaded(n: int, seconds: float, tmp: Path) -> dict[str, Any]:
+    ticks = round(seconds / DT)
+    e = emulator(spec_for(n, ticks, tmp), tmp / f"out-overloaded-{n}")
+    print(f"  overloaded: {n} agents: realtime_held {e['held']}, 'real time not held:' line "
+          f"{'printed' if e['not_held_line'] else 'MISSING'}; stale {100 * e['stale']:.1f} %", flush=True)
+    return {"agents": n, "ticks": ticks, "run": e}
+
+
+def pct(values: list[float]) -> str:
+    return record.spread([100 * v for v in values], "{:.2f}")
+
+
+def report(results: dict[str, Any]) -> str:
+    """The tables of a results document, as markdown (also what the script prints)."""
+    lines = ["| agents | hogs | emulator stale % | pattern stale % | emulator lost % | pattern lost % | "
+             "pairs within (stale, lost) | medians within | diverged | converged | start-up s |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for case in results["cases"]:
+        runs, j = case["runs"], case["judged"]
+        e = [x["emulator"] for x in runs]
+        p = [x["pattern"] for x in runs]
+        name = "4 (rectangle)" if case["agents"] == 4 else f"{case['agents']} (ring)"
+        lines.append(
+            f"| {name} | {case['hogs']} | {pct([x['stale'] for x in e])} | {pct([x['stale'] for x in p])} | "
+            f"{pct([x['lost'] for x in e])} | {pct([x['lost'] for x in p])} | "
+            f"{j['each_within']['stale']}, {j['each_within']['lost']} of {j['pairs']} | "
+            f"{'yes' if j['median_within']['stale'] else 'no'}, {'yes' if j['median_within']['lost'] else 'no'} | "
+            f"{j['diverged']} | {j['converged']} | {record.spread([x['startup_s'] for x in e], '{:.2f}')} |")
+    own = [(c, [x["pattern_own_router"] for x in c["runs"] if "pattern_own_router" in x]) for c in results["cases"]]
+    if any(runs for _, runs in own):
+        lines += ["", "The pattern with the router in its own process (stale % / lost %):", ""]
+        lines += [f"* {c['agents']} agents, {c['hogs']} hogs: {pct([x['stale'] for x in r])} / "
+                  f"{pct([x['lost'] for x in r])}" for c, r in own if r]
+    over = results.get("overloaded")
+    if over:
+        e = over["run"]
+        lines += ["", f"Overloaded ({over['agents']} agents): `realtime_held` {str(e['held']).lower()}, the "
+                      f"`real time not held:` line {'printed' if e['not_held_line'] else 'missing'}, "
+                      f"{100 * e['stale']:.1f} % stale commands."]
+    return "\n".join(lines)
+
+
+def markdown(doc: dict[str, Any]) -> str:
+    """The section of docs/performance.md for a ``bench/realtime.py`` document."""
+    return ("## Real time against its floor (`bench/realtime.py`)\n\n"
+            "Stale commands and lost readings at dt = 0.01 s, min / median / max over interleaved pairs: the "
+            "minimal push pattern (`bench/realtime_pattern.py`, the router in the coordinator's process) and "
+            "then the emulator. *Within*: emulator <= max(1.5 x pattern, pattern + 2 points) in a pair; for "
+            "the medians + 1 point.\n\n" + report(doc["results"]))
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=(__doc__ or "").splitlines()[0])
+    parser.add_argument("--agents", default="20,10,4", help="sizes: 4 is the rectangle, 5 or more the ring")
+    parser.add_argument("--hogs", default="0,2", help="loads: busy loops beside the run (default 0,2)")
+    parser.add_argument("--pairs", type=int, default=5, help="interleaved pairs per size and load (default 5)")
+    parser.add_argument("--seconds", type=float, default=15.0, help="wall (= simulated) seconds per run")
+    parser.add_argument("--own-router", action="store_true", help="also the pattern with its router in its own process")
+    parser.add_argument("--overloaded", type=int, default=40, metavar="N",
+                        help="end with one real-time run of N agents (default 40; 0: none)")
+    parser.add_argument("--all-loads", action="store_true",
+                        help="every size under every load (default: the rings idle, the rectangle under each load)")
+    parser.add_argument("--json", metavar="FILE", help="write the results document (bench/record.py)")
+    args = parser.parse_args()
+    sizes = int_list(parser, "--agents", args.agents, 4)
+    if any(n != 4 and n < 5 for n in sizes):
+        parser.error(f"--agents: expected 4 (the rectangle) or at least 5 (the ring), got {args.agents!r}")
+    loads = int_list(parser, "--hogs", args.hogs, 0)
+    if args.pairs < 1:
+        parser.error(f"--pairs: expected an integer >= 1, got {args.pairs}")
+    if not args.seconds > 1.0:
+        parser.error(f"--seconds: expected a number > 1, got {args.seconds:g}")
+    if args.overloaded and args.overloaded < 5:
+        parser.error(f"--overloaded: expected 0 or at least 5 agents, got {args.overloaded}")
+    results: dict[str, Any] = {"dt": DT, "seconds": args.seconds, "cases": []}
+    started = time.monotonic()
     with tempfile.TemporaryDirectory(prefix="bench-realtime-") as tmp_dir:
         tmp = Path(tmp_dir)
         for n in sizes:
-            spec = spec_for(n, ticks, tmp)
-            graph = graph_file(spec)
-            model = compile_model(load_spec(spec))
-            ref_error = float(target_errors(model, analyse(model.spec).target, simulate(model).p[-1:])[0])
-            for load in loads:
-                runs: list[dict[str, Any]] = []
-                for r in range(args.repeat):
-                    busy = hogs(load)
-                    try:
-                        emu = emulator(spec, tmp / f"out-{n}-{load}-{r}")
-                        pat = pattern(n, ticks, graph)
-                    finally:
-                        for h in busy:
-                            h.kill()
-                            h.wait()
-                    runs.append({"emulator": emu, "pattern": pat})
-                    print(f"  n={n:2d} hogs={load} run {r + 1}: emulator stale {100 * emu['stale']:6.2f} % "
-                          f"lost {100 * emu['lost']:6.2f} %   pattern stale {100 * pat['stale']:6.2f} % "
-                          f"lost {100 * pat['lost']:6.2f} %   final |p-p*| {emu['final_target_error']:.2e} "
-                          f"(reference {ref_error:.2e})   steal {stolen(emu['steal'])} / {stolen(pat['steal'])}",
-                          flush=True)
-                results[f"{n}/{load}"] = {"agents": n, "hogs": load, "reference_final_target_error": ref_error,
-                                          "runs": runs}
+            for load in loads if n == 4 or args.all_loads else [0]:
+                results["cases"].append(run_case(n, load, args, tmp))
+        if args.overloaded:
+            results["overloaded"] = overloaded(args.overloaded, min(args.seconds, 5.0), tmp)
     print()
-    steals = [x[kind]["steal"] for entry in results.values() for x in entry["runs"] for kind in ("emulator", "pattern")]
-    print(f"machine: {cpu_model()}, {platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}; "
-          f"dt = {DT} s, {ticks} ticks per run, {args.repeat} interleaved runs: best / median")
-    print(f"CPU time stolen by the hypervisor during the runs: {stolen_range(steals)} "
-          "(0 on bare metal; a run with more than a few % says more about its neighbours than about it)")
-    print(f"{'agents':>6} {'hogs':>4} | {'emu stale %':>13} {'emu lost %':>13} | {'push stale %':>13} "
-          f"{'push lost %':>13} | {'emu latency ms p50/p99':>22} {'reading age p50/p99':>20} | "
-          f"{'final |p-p*| emu / ref':>24}")
-    for entry in results.values():
-        runs = entry["runs"]
-
-        def cell(kind: str, key: str, runs: list[dict[str, Any]] = runs) -> str:
-            values = [100 * x[kind][key] for x in runs]
-            return f"{min(values):5.2f} / {statistics.median(values):5.2f}"
-
-        lat = runs[0]["emulator"]["latency_ms"]
-        age = runs[0]["emulator"]["reading_age_ms"]
-        finals = [x["emulator"]["final_target_error"] for x in runs]
-        print(f"{entry['agents']:>6} {entry['hogs']:>4} | {cell('emulator', 'stale'):>13} "
-              f"{cell('emulator', 'lost'):>13} | {cell('pattern', 'stale'):>13} {cell('pattern', 'lost'):>13} | "
-              f"{lat['median']:>9.2f} / {lat['p99']:>8.2f} {age['median']:>9.2f} / {age['p99']:>7.2f} | "
-              f"{statistics.median(finals):>10.2e} / {entry['reference_final_target_error']:.2e}")
-    print()
-    print("where the period goes (emulator, median run, over the middle half of the run): CPU ms per tick by role "
-          "(per process in brackets), run-queue wait ms per tick (all processes), runnable processes mean / max")
-    for entry in results.values():
-        runs = entry["runs"]
-        med = sorted(runs, key=lambda x: x["emulator"]["stale"])[len(runs) // 2]["emulator"]
-        cpu = ", ".join(f"{r} {v:.2f} ({v / med['processes'][r]:.2f})"
-                        for r, v in sorted(med["cpu_ms_per_tick"].items()))
-        if not cpu:  # each process is read every 0.5 s: its middle half held fewer than two readings
-            print(f"{entry['agents']:>6} agents, {entry['hogs']} hogs: cpu n/a (the run is too short for two "
-                  f"readings of each process in its middle half; --seconds 5 or more); stolen {stolen(med['steal'])}")
-            continue
-        mean, peak = med["procs_running"]
-        total = sum(med["cpu_ms_per_tick"].values())
-        print(f"{entry['agents']:>6} agents, {entry['hogs']} hogs: cpu {cpu} (sum {total:.2f} of "
-              f"{1e3 * DT * (os.cpu_count() or 1):.0f} available); run-queue wait "
-              f"{med['runqueue_wait_ms_per_tick']:.2f}; runnable {mean:.1f} / {peak}; this watcher "
-              f"{med['watch_cpu_ms_per_tick']:.2f}; stolen {stolen(med['steal'])}")
+    print(f"machine: {record.cpu_model()}, {os.cpu_count()} cores; {time.monotonic() - started:.0f} s; "
+          f"load average {os.getloadavg()[0]:.1f} at the end")
+    print(report(results))
     if args.json:
-        Path(args.json).write_text(json.dumps({"machine": machine_record(), "results": results}, indent=2))
+        record.write(args.json, "realtime", results)
     return 0
 
 

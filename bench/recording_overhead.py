@@ -30,7 +30,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "bench"))
 sys.path.insert(0, str(ROOT))
 
-from realtime import descendants, role  # noqa: E402
+from watch import descendants, role  # noqa: E402
 
 from recording.recorder import resident_mb  # noqa: E402
 

@@ -62,7 +62,7 @@ sys.path.insert(0, str(ROOT / "bench"))
 sys.path.insert(0, str(ROOT))
 
 from lockstep import spec_for  # noqa: E402
-from realtime import descendants, role  # noqa: E402
+from watch import descendants, role  # noqa: E402
 
 from formation.outputs import atomic_write_bytes  # noqa: E402
 from recording.recorder import resident_mb  # noqa: E402

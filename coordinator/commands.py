@@ -93,6 +93,10 @@ def register(sub: Any) -> None:
                    help="wait (like for the agents) for `formation recorder` of the run before tick 0, and let it "
                         "finish the recording before reporting completion (a recorder that is up anyway is used too)")
     p.add_argument("--quiet", action="store_true", help="no progress bar and no summary table")
+    p.add_argument("--serve", action="append", metavar="ENDPOINT",
+                   help="be the run's router too: this process's session is a Zenoh router listening on ENDPOINT "
+                        "(repeatable), which the agents connect to; no separate router on the per-tick path "
+                        "(docs/distributed.md, \"The collapse\"). Not with --connect/--listen")
     p.add_argument("--no-verdict-line", action="store_true", help=argparse.SUPPRESS)  # (formation run prints it)
     p.set_defaults(handler=cmd_coordinator)
 
@@ -124,7 +128,15 @@ def cmd_coordinator(args: argparse.Namespace) -> int:
     _positive(args.tick_timeout, "--tick-timeout")
     positive_int(args.stride, "--stride")
     keys = KeySpace(check_run_id(args.run_id))
-    options = secure_options(client_options(args.connect, args.listen, args.lease_ms, args.connect_timeout), args)
+    if args.serve and (args.connect or args.listen):
+        raise UsageError("--serve: the coordinator is then the router; drop --connect and --listen")
+    if args.serve:
+        from transport.session import router_options
+
+        options = router_options(args.serve, args.lease_ms)
+    else:
+        options = secure_options(client_options(args.connect, args.listen, args.lease_ms, args.connect_timeout),
+                                 args)
     spec, analysis = load_checked_spec(args.spec)
     out = prepare_out_dir(args.out)
     write_spec_copy(out, args.spec)  # the output directory is self-contained (formation plot DIR)
@@ -205,6 +217,14 @@ def cmd_run(args: argparse.Namespace) -> int:
         live_url=live_url, secure=args.secure, tls=tls,
         neighbours=run_neighbours(_analysis.model) if args.secure else {},
     )
+    if launcher.mode == "realtime":
+        from coordinator.launcher import overload_warning
+        from coordinator.summary import cores
+
+        processes = len(spec.ids) + 1 + int(not args.connect) + int(record)  # agents, coordinator, router, recorder
+        warning = overload_warning(processes, spec.run.dt, cores())
+        if warning is not None:
+            print(warning, file=sys.stderr, flush=True)
     code = launcher.run()
     if record:
         from recording.verify import salvage_if_unfinished

@@ -274,6 +274,26 @@ def _kill_all(children: list[Child]) -> None:
             c.proc.stderr.close()
 
 
+#: CPU one process of a real-time run takes per tick (s), whatever the period: its messages and
+#: wake-ups. Measured with bench/realtime.py's watcher on the 2-core development VM: 12.5 ms for
+#: the 22 processes of a 20-agent run, 5.5 ms for the 13 of a 10-agent run (0.42-0.57 ms each).
+PROCESS_TICK_CPU_S = 0.5e-3
+
+
+def overload_warning(processes: int, dt: float, n_cores: int) -> str | None:
+    """The warning line for a real-time run of ``processes`` on this host's ``n_cores`` at period
+    ``dt`` (s) when they plainly cannot keep it: ``processes`` x :data:`PROCESS_TICK_CPU_S` is
+    more CPU per tick than the cores have in one period; None otherwise."""
+    need = processes * PROCESS_TICK_CPU_S
+    have = n_cores * dt
+    if need <= have:
+        return None
+    return (f"formation run: warning: real time cannot hold here: {processes} processes need about "
+            f"{1e3 * need:.3g} ms of CPU per tick ({1e3 * PROCESS_TICK_CPU_S:g} ms each, measured), more than "
+            f"the {1e3 * have:.3g} ms that {n_cores} cores have in a period of {1e3 * dt:g} ms; expect stale "
+            "commands (fewer agents per host, more hosts, or a longer dt)")
+
+
 def new_run_id() -> str:
     """A fresh random run id (12 hex digits)."""
     return uuid.uuid4().hex[:12]

@@ -18,9 +18,12 @@ CASES = [
     ("lockstep.py", ["--agents", "2"], "--agents: expected comma-separated integers >= 3, got '2'"),
     ("lockstep.py", ["--repeat", "0"], "--repeat: expected a number > 0, got 0"),
     ("lockstep.py", ["--scale", "-1"], "--scale: expected a number > 0, got -1"),
-    ("realtime.py", ["--seconds", "0"], "--seconds: expected a number > 0.01, got 0"),
+    ("realtime.py", ["--seconds", "0"], "--seconds: expected a number > 1, got 0"),
     ("realtime.py", ["--hogs", "0,-2"], "--hogs: expected comma-separated integers >= 0, got '0,-2'"),
-    ("realtime.py", ["--agents", ""], "--agents: expected comma-separated integers >= 3, got ''"),
+    ("realtime.py", ["--agents", ""], "--agents: expected comma-separated integers >= 4, got ''"),
+    ("realtime.py", ["--agents", "20,4,3"], "--agents: expected comma-separated integers >= 4, got '20,4,3'"),
+    ("realtime.py", ["--agents", "4,5", "--pairs", "0"], "--pairs: expected an integer >= 1, got 0"),
+    ("realtime_pattern.py", ["--graph", "g.json", "--ticks", "10"], "--ticks: expected more than --warmup (50)"),
     ("tick_work.py", ["--agents", "2"], "--agents"),
 ]
 

@@ -15,6 +15,7 @@ import subprocess
 from pathlib import Path
 from typing import Any
 
+from coordinator.launcher import PROCESS_TICK_CPU_S, overload_warning
 from tests.distributed_support import formation, new_run_id, router, summary, write_spec
 
 PORTS = (20400, 20799)  # this file's loopback range
@@ -64,6 +65,20 @@ def test_an_overloaded_run_says_real_time_was_not_held(tmp_path: Path) -> None:
     lines = done.stderr.strip().splitlines()
     assert lines[-1] == t["realtime_verdict"]  # the run's last line, once
     assert sum(line.startswith("real time not held:") for line in lines) == 1
+    # warned once before it started: 6 processes (router included) x 0.5 ms > 2 cores x 0.1 ms
+    assert lines[0].startswith("formation run: warning: real time cannot hold here: 6 processes need about 3 ms")
+    assert sum("real time cannot hold here" in line for line in lines) == 1
+
+
+def test_the_overload_warning_compares_the_cpu_per_tick_with_the_cores() -> None:
+    per = PROCESS_TICK_CPU_S
+    assert overload_warning(40, 40 * per / 2, 2) is None  # exactly what 2 cores have in a period: not plainly over
+    warning = overload_warning(41, 40 * per / 2, 2)
+    assert warning is not None
+    assert "41 processes" in warning
+    assert "2 cores" in warning
+    assert overload_warning(22, 0.01, 2) is None  # 20 agents at dt = 0.01 s: 11 of the 20 ms
+    assert overload_warning(42, 0.01, 2) is not None  # 40 agents: 21 ms
 
 
 def test_the_coordinator_piece_ends_with_the_line_and_lockstep_has_none(tmp_path: Path) -> None:
