@@ -182,3 +182,30 @@ def test_pieces_started_one_by_one(tmp_path: Path) -> None:
     assert codes == [0, 0, 0, 0]
     assert not wait_gone([a.pid for a in agents], 1.0)
     assert_matches_reference(spec, out)
+
+
+def test_the_coordinator_as_the_router_equals_reference(tmp_path: Path) -> None:
+    """``formation coordinator --serve EP``: no router process; the agents connect to the coordinator."""
+    spec = write_spec(tmp_path, "rectangle_2d", ticks=200, noise={"position_sigma": 0.05}, delay={"steps": 2})
+    out = tmp_path / "out"
+    run_id = new_run_id("serve")
+    endpoint = f"tcp/127.0.0.1:{free_port(within=PORT_RANGE)}"
+    agents = subprocess.Popen(formation("agents", str(spec), "--connect", endpoint, "--run-id", run_id),
+                              stderr=subprocess.PIPE, text=True)
+    try:
+        done = subprocess.run(formation("coordinator", str(spec), "--out", str(out), "--serve", endpoint,
+                                        "--run-id", run_id, "--quiet"),
+                              capture_output=True, text=True, timeout=120, check=False)
+        _, err = agents.communicate(timeout=60)
+    finally:
+        if agents.poll() is None:
+            agents.kill()
+            agents.wait()
+    assert done.returncode == 0, done.stderr
+    assert agents.returncode == 0, err
+    assert_matches_reference(spec, out)
+    bad = subprocess.run(formation("coordinator", str(spec), "--out", str(tmp_path / "bad"), "--serve", endpoint,
+                                   "--connect", endpoint), capture_output=True, text=True, timeout=60, check=False)
+    assert bad.returncode == 2
+    assert bad.stderr.strip() == ("formation: error: --serve: the coordinator is then the router; "
+                                  "drop --connect and --listen")
