@@ -76,18 +76,18 @@ def cores() -> int:
 def verdict(stale: int, integrations: int, lost: int, readings: int, completed: bool, processes: int,
             n_cores: int) -> tuple[bool, str]:
     """``(held, sentence)``: whether real time was held (at most :data:`HELD_MAX` of the commands
-    stale and of the readings lost, and the run completed) and one sentence that says so; the
-    not-held sentence begins ``real time not held:`` and names both fractions with their
-    denominators, ``processes`` and ``n_cores``."""
+    stale and of the readings lost, over the ticks run: a run stopped early can have held it) and
+    one sentence that says so; the not-held sentence begins ``real time not held:`` and names both
+    fractions with their denominators, ``processes`` and ``n_cores``."""
     fs = stale / integrations if integrations else 0.0
     fl = lost / readings if readings else 0.0
-    held = completed and fs <= HELD_MAX and fl <= HELD_MAX
+    held = fs <= HELD_MAX and fl <= HELD_MAX
     figures = (f"{100 * fs:.1f} % of the commands were stale ({stale} of {integrations} integrations) and "
                f"{100 * fl:.1f} % of the readings lost ({lost} of {readings})")
     where = f"{processes} processes of the run on this host's {n_cores} cores"
+    why = "" if completed else " (the run stopped early)"
     if held:
-        return True, f"real time held: {figures}, within {100 * HELD_MAX:g} % each, with {where}."
-    why = "" if completed else "; the run did not complete"
+        return True, f"real time held: {figures}, within {100 * HELD_MAX:g} % each{why}, with {where}."
     return False, (f"real time not held: {figures}, above {100 * HELD_MAX:g} %{why}, with {where}; "
                    "fewer processes per core (or more hosts) give it room (docs/distributed.md).")
 

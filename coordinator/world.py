@@ -71,7 +71,7 @@ class CoordinatorProcess:
                                     wall_offset=time.time() - time.perf_counter(), run_id=config.keys.run_id,
                                     via_router=router_reachable(session), wait_agents_s=config.wait_agents_s,
                                     tick_timeout_s=config.tick_timeout_s, stride=config.stride,
-                                    recorder=config.recorder)
+                                    recorder=config.recorder, dt_stable=analysis.rates.dt_max)
         self.lock = threading.Lock()
         self.turns = Turns(self.core, self.lock, self._dispatch, lambda: router_reachable(session), HOUSEKEEPING_S)
         self.agent_of = {config.keys.command(i): i for i in self.core.ids}

@@ -343,14 +343,17 @@ class CoordinatorCore:
 
     ``via_router``: the process is a router's client (see :mod:`protocol.outage`); ``recorder``:
     wait for the recorder's token before tick 0 (a recorder that is up anyway is used too);
-    ``wait_agents_s``: how long to wait for every agent before tick 0; ``tick_timeout_s``: the
+    ``dt_stable``: the step (s) below which the sampled loop is stable (``formation check``'s bound;
+    a divergence above it blames dt); ``wait_agents_s``: how long to wait for every agent before
+    tick 0; ``tick_timeout_s``: the
     lockstep bound on one tick; ``stride``: keep every ``stride``-th state in :attr:`trajectory`
     (and always the last one); ``started``: monotonic start time.
     """
 
     def __init__(self, model: FormationModel, mode: Mode, *, started: float, wall_offset: float,
                  run_id: str = "default", via_router: bool = True, wait_agents_s: float = 60.0,
-                 tick_timeout_s: float = 30.0, stride: int = 1, recorder: bool = False) -> None:
+                 tick_timeout_s: float = 30.0, stride: int = 1, recorder: bool = False,
+                 dt_stable: float = math.inf) -> None:
         spec = model.spec
         self.model = model
         self.spec = spec
@@ -359,6 +362,7 @@ class CoordinatorCore:
         self.row = {agent_id: r for r, agent_id in enumerate(self.ids)}
         self.n, self.d = model.n, model.d
         self.dt = spec.run.dt
+        self.dt_stable = dt_stable  # the sampled loop is stable for dt below this (formation check), s
         self.T = spec.run.ticks
         self.stride = stride
         self.started = started
@@ -624,13 +628,15 @@ class CoordinatorCore:
         self.ticks.begin(self, now)
 
     def divergence_cause(self) -> str:
-        """The likely cause of a divergence, for its message: in real time with more than
-        :data:`STALE_BLAME` of the commands stale, their share and age (a loop whose commands come
-        periods late can be unstable at a dt the spec's own margin allows); otherwise the step."""
+        """The likely cause of a divergence, for its message: in real time, at a dt below the
+        stability bound ``dt_stable`` and with more than :data:`STALE_BLAME` of the commands stale,
+        their share and age (a loop whose commands come periods late can be unstable at a dt the
+        spec's own margin allows); otherwise the step."""
         stats = self.stats
         integrations = sum(stats.integrations.values())
         stale = sum(stats.stale_commands.values())
-        if self.mode != "realtime" or not integrations or stale <= STALE_BLAME * integrations:
+        if (self.mode != "realtime" or self.dt >= self.dt_stable or not integrations
+                or stale <= STALE_BLAME * integrations):
             return "is dt too large?"
         lag = lag_summary(stats.command_lag)
         return (f"{100 * stale / integrations:.1f} % of the commands so far were stale ({stale} of {integrations} "

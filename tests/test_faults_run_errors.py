@@ -55,13 +55,15 @@ def test_a_diverging_run_stops_with_exit_4_at_the_tick_it_diverges(tmp_path: Pat
                                     "--port", str(free_port(within=PORTS)), "--run-id", new_run_id("diverge")),
                           capture_output=True, text=True, timeout=120, check=False)
     assert done.returncode == 4, done.stderr
+    # (dt is beyond the stability bound: that is named, not the stale commands a loaded machine may add in real
+    # time, whose line then follows)
     m = re.fullmatch(r"formation: error: the formation diverged at tick (\d+) \(\|u\| >= 1e\+09 m/s\); "
-                     r"is dt too large\?\n", done.stderr)
+                     r"is dt too large\?\n(real time not held: .*\n)?", done.stderr)
     assert m, done.stderr
     k = int(m.group(1))
     s = summary(out)
     assert (s["status"], s["completed"], s["ticks"]) == ("error", False, k)
-    assert s["error"] == done.stderr.strip().removeprefix("formation: error: ")
+    assert s["error"] == done.stderr.splitlines()[0].removeprefix("formation: error: ")
     with np.errstate(all="ignore"):  # the reference overflows to inf and nan
         ref = reference(spec)
         # where it diverged, independently: the commands of the reference's tick k (each agent's

@@ -311,6 +311,17 @@ def test_realtime_divergence_after_stale_commands_names_them_and_no_fraction_exc
         "the formation diverged at tick 3 (|u| >= 1e+09 m/s); 66.7 % of the commands so far were stale (8 of 12 "
         "integrations), applied 1.5 periods late (median of the stale ones; up to 2): real time was not held, and a "
         "loop whose commands come that late can diverge at a dt the spec allows (formation check)")
+    # at a dt the loop is unstable at anyway (formation check's bound), dt is named, stale or not
+    core, _ = started(model, "realtime", dt_stable=0.5)
+    core.on_timer(1.0, True)
+    core.on_timer(2.0, True)
+    for i in IDS:
+        core.on_command(i, command(1, i, (codec.VALUE_LIMIT, 0.0)), 2.5)
+    core.on_timer(3.0, True)
+    stop = stop_of(core)
+    assert stop is not None
+    assert sum(core.stats.stale_commands.values()) == 8  # (nothing came before tick 1: all of it stale)
+    assert stop.message.endswith("is dt too large?")
     # lockstep keeps the old question
     core, _ = started(rectangle(dt=1.0, duration=10.0))
     for i in IDS:
