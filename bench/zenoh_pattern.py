@@ -31,6 +31,9 @@ Usage::
     python bench/zenoh_pattern.py --agents 4 --ticks 2000 [--peer] [--design inbox|channels]
 
 The last stdout line is JSON: {"agents":..,"ticks":..,"ticks_per_s":..,...}.
+
+Lockstep only: the real-time floor is ``bench/realtime_pattern.py`` (its minimal pattern replaced
+the real-time push design that was here, which was heavier and no floor).
 """
 from __future__ import annotations
 
@@ -253,9 +256,6 @@ def run_coordinator(args) -> int:
                 return 2
         t_ready = time.perf_counter() - t_ready
 
-        if args.realtime:
-            csub.undeclare()  # (a channel nobody drains would block Zenoh's thread once full)
-            return coordinator_realtime(args, s, pubs, n)
         resends = 0
         durations = []
         total = args.warmup + args.ticks
@@ -316,62 +316,6 @@ def run_coordinator(args) -> int:
         s.close()
 
 
-def coordinator_realtime(args, s, pubs, n) -> int:
-    """Real time: integrate tick k at t0 + (k+1) dt with each agent's newest command (no waiting);
-    a command older than k is stale. Commands carry the agents' lost/readings counts."""
-    dt = args.realtime
-    K = keys(args.run)
-    newest = [-1] * n
-    counts = [(0, 0)] * n
-    latency = []
-    lock = threading.Lock()
-
-    def on_cmd(smp):
-        m = msgpack.unpackb(smp.payload.to_bytes())
-        if not m:
-            return
-        i = m["i"]
-        with lock:
-            if m["k"] > newest[i]:
-                newest[i] = m["k"]
-                counts[i] = (m["lo"], m["rd"])
-                latency.append(1e3 * (time.time() - m["ts"]))
-    s.declare_subscriber(K["cmd_all"], on_cmd)
-    stale = 0
-    jitter = []
-    total = args.ticks
-    t0 = time.perf_counter()
-    for k in range(total):
-        instant = t0 + (k + 1) * dt
-        left = instant - time.perf_counter()
-        if left > 0:
-            time.sleep(left)
-        jitter.append(1e3 * (time.perf_counter() - instant))
-        with lock:
-            stale += sum(1 for i in range(n) if newest[i] < k)
-        sent = time.time()
-        payloads = [msgpack.packb({"k": k + 1, "p": truth_position(i, n, k + 1), "ts": sent}) for i in range(n)]
-        for i in range(n):
-            pubs[i].put(payloads[i])
-    time.sleep(5 * dt)
-    for i in range(n):
-        pubs[i].put(msgpack.packb({"k": -2, "p": [0.0, 0.0], "ts": 0.0}))
-    lost = sum(c[0] for c in counts)
-    readings = sum(c[1] for c in counts)
-    latency.sort()
-    jitter.sort()
-    res = {"agents": n, "ticks": total, "mode": "realtime", "dt": dt, "design": args.design,
-           "stale_command_fraction": stale / (n * total), "lost_reading_fraction": lost / max(readings, 1),
-           "command_latency_ms": {"median": statistics.median(latency) if latency else None,
-                                  "p99": latency[int(0.99 * (len(latency) - 1))] if latency else None},
-           "loop_jitter_ms": {"median": statistics.median(jitter), "p99": jitter[int(0.99 * (len(jitter) - 1))]}}
-    print("RESULT " + json.dumps(res), flush=True)
-    return 0
-
-
-# --------------------------------------------------------------------------- #
-# agent
-# --------------------------------------------------------------------------- #
 class AgentBase:
     def __init__(self, args):
         self.args = args
@@ -641,22 +585,11 @@ class PushAgent(AgentBase):
         lock = threading.Lock()
         state = {"k": -1, "own": None, "last": None, "lost": 0, "readings": 0, "deadline": math.inf}
         got: dict[int, dict[int, list]] = {}     # tick -> {neighbour: position}
-        held: dict[int, list] = {}               # neighbour -> newest position (real time: held readings)
         nbrs = self.nbrs
         done = threading.Event()
-        realtime = self.args.realtime
 
         def send(k, have):
-            if realtime:
-                missing = len(nbrs) - len(have)
-                state["lost"] += missing
-                state["readings"] += len(nbrs)
-                have = {**{j: held[j] for j in nbrs if j in held}, **have}
-                held.update(have)
-                c = msgpack.packb({"k": k, "i": self.i, "u": [0.0, 0.0], "ts": time.time(),
-                                   "lo": state["lost"], "rd": state["readings"]})
-            else:
-                c = self.command(k, state["own"], have)
+            c = self.command(k, state["own"], have)
             state["last"] = k
             state["deadline"] = math.inf
             cmd_pub.put(c)
@@ -671,13 +604,6 @@ class PushAgent(AgentBase):
                 return
             send(k, have)
 
-        def sampler():  # real time: sample with what is there half a period after the truth
-            while not done.wait(0.0005):
-                with lock:
-                    k = state["k"]
-                    if time.perf_counter() >= state["deadline"] and state["last"] != k and held:
-                        send(k, got.get(k, {}))
-
         def on_truth(data):
             m = msgpack.unpackb(data)
             k = m["k"]
@@ -685,14 +611,10 @@ class PushAgent(AgentBase):
                 done.set()
                 return
             if k <= state["k"]:                  # re-sent truth: our command was missed
-                if k == state["last"] and not realtime:
+                if k == state["last"]:
                     cmd_pub.put(self.command(k, state["own"], got.get(k, {})))
                 return
-            if realtime and state["k"] >= 0 and state["last"] != state["k"]:
-                state["lost"] += len(nbrs)       # the previous tick was never sampled
-                state["readings"] += len(nbrs)
             state["k"], state["own"] = k, m["p"]
-            state["deadline"] = time.perf_counter() + 0.5 * realtime if realtime else math.inf
             pos_pub.put(msgpack.packb({"k": k, "i": self.i, "p": m["p"], "ts": time.time()}))
             maybe_command(k)
 
@@ -700,12 +622,8 @@ class PushAgent(AgentBase):
             m = msgpack.unpackb(data)
             k = m["k"]
             if k < state["k"]:
-                if realtime:
-                    held[m["i"]] = m["p"]
                 return
             got.setdefault(k, {})[m["i"]] = m["p"]
-            if realtime and not held:
-                held.update(got[k])
             maybe_command(k)
 
         if self.args.design in ("push", "push-advanced"):
@@ -739,8 +657,6 @@ class PushAgent(AgentBase):
             return 2
         token = s.liveliness().declare_token(self.K["ready"](self.i))  # noqa: F841
         stop.on_stop(done.set)
-        if realtime:
-            threading.Thread(target=sampler, daemon=True).start()
         if self.args.design in ("push", "push-advanced"):
             while not done.wait(0.2) and not stop.is_set():
                 pass
@@ -842,8 +758,6 @@ def run_launcher(args) -> int:
               "--design", args.design]
     if args.graph:
         common += ["--graph", args.graph]
-    if args.realtime:
-        common += ["--realtime", str(args.realtime)]
     if args.peer:
         common.append("--peer")
     if not args.indirect:
@@ -871,7 +785,7 @@ def run_launcher(args) -> int:
                                  stdout=subprocess.DEVNULL)
             agents.append(a)
             procs.append(a)
-        budget = READY_TIMEOUT + TICK_TIMEOUT + (args.ticks + args.warmup) * max(0.5, 2 * args.realtime)
+        budget = READY_TIMEOUT + TICK_TIMEOUT + (args.ticks + args.warmup) * 0.5
         line = wait_line(coord, "RESULT", budget)
         result = json.loads(line[len("RESULT "):])
     except (RuntimeError, TimeoutError) as e:
@@ -903,8 +817,6 @@ def main(argv=None) -> int:
                     help="query designs (channels, inbox) or the push designs (push: work in the callbacks; "
                          "push-queue: callbacks hand samples to the main thread; push-advanced: push on "
                          "zenoh.ext's AdvancedPublisher/AdvancedSubscriber, with a cache, history and recovery)")
-    ap.add_argument("--realtime", type=float, default=0.0, metavar="DT",
-                    help="push design only: real time at period DT (s) instead of lockstep")
     ap.add_argument("--graph", metavar="FILE",
                     help="JSON list of 0-based neighbour lists (default: ring plus chord)")
     ap.add_argument("--direct", dest="indirect", action="store_false",
@@ -920,8 +832,6 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     if args.agents < 3:
         ap.error("--agents must be >= 3")
-    if args.realtime and not args.design.startswith("push"):
-        ap.error("--realtime: only with the push designs")
     if args.graph:
         global GRAPH
         with open(args.graph) as f:
