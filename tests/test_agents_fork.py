@@ -98,3 +98,16 @@ def test_no_agent_outlives_its_parent(tmp_path: Path, signum: int) -> None:
     assert left == []
     if signum == signal.SIGINT:
         assert agents.returncode == 128 + signal.SIGINT  # the first agent's code: interrupted
+
+
+@pytest.mark.parametrize(("ids", "message"), [
+    ("1,9", "formation: error: --ids: agent 9 is not in {spec} (ids: 1, 2, 3, 4)"),
+    ("1,x", "formation: error: --ids: expected agent ids separated by commas (e.g. 1,2,3), got '1,x'"),
+    ("2,2", "formation: error: --ids: an agent is named twice in '2,2'"),
+])
+def test_bad_ids_are_one_line_and_exit_2_before_any_fork(tmp_path: Path, ids: str, message: str) -> None:
+    spec = write_spec(tmp_path, "rectangle_2d", ticks=10)
+    done = subprocess.run(formation("agents", str(spec), "--ids", ids, "--connect", "tcp/127.0.0.1:9"),
+                          capture_output=True, text=True, timeout=60)
+    assert done.returncode == 2
+    assert done.stderr == message.format(spec=spec) + "\n"

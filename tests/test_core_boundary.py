@@ -91,7 +91,8 @@ def test_adapter_subcommands_are_registered_in_order() -> None:
 
     sub = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction))
     assert list(sub.choices) == ["check", "simulate", "laws", "check-law", "dynamics", "run", "router", "coordinator",
-                                 "agent", "recorder", "view", "plot", "sweep", "compose", "secrets", "info", "native"]
+                                 "agent", "agents", "recorder", "view", "plot", "sweep", "compose", "secrets", "info",
+                                 "native"]
 
 
 WITHOUT_RERUN = (
