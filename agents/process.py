@@ -1,9 +1,13 @@
 """One agent process: the thin Zenoh shell around :class:`protocol.agent.AgentCore`.
 
-Every input arrives in a Zenoh callback; the shell hands it to the core under one lock and carries
-out what the core returns, still inside the callback (a thread hand-off per message measured
-15-20 % of a lockstep tick: ``bench/zenoh_pattern.py --design push`` vs ``push-queue``). The main
-thread sleeps until the core's next deadline or a housekeeping period. Before it announces itself
+The neighbours' positions, queries and control messages arrive in Zenoh callbacks; the shell hands
+each to the core under one lock and carries out what the core returns, still inside the callback
+(a thread hand-off per message measured 15-20 % of a lockstep tick: ``bench/zenoh_pattern.py
+--design push`` vs ``push-queue``). The truth comes on a ring channel, read by a thread of the
+shell's own that takes the newest truth first (no queue keeps work for a tick a newer truth
+superseded) and, in real time, waits for the round's sampling instant itself; the main thread
+sleeps until the core's next deadline (lockstep's recovery) or a housekeeping period
+(docs/distributed.md, "The collapse at the machine's limit"). Before it announces itself
 (token ``alive/agent/<i>``) the agent pings every neighbour's queryable until it answers: a
 neighbour declares its subscriptions before its queryable, so it then hears this agent too.
 """

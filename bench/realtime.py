@@ -192,8 +192,8 @@ def pct(values: list[float]) -> str:
 def report(results: dict[str, Any]) -> str:
     """The tables of a results document, as markdown (also what the script prints)."""
     lines = ["| agents | hogs | emulator stale % | pattern stale % | emulator lost % | pattern lost % | "
-             "pairs within (stale, lost) | medians within | diverged | converged | start-up s |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
+             "pairs within (stale, lost) | medians within | diverged | converged | start-up s | load average |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for case in results["cases"]:
         runs, j = case["runs"], case["judged"]
         e = [x["emulator"] for x in runs]
@@ -204,7 +204,8 @@ def report(results: dict[str, Any]) -> str:
             f"{pct([x['lost'] for x in e])} | {pct([x['lost'] for x in p])} | "
             f"{j['each_within']['stale']}, {j['each_within']['lost']} of {j['pairs']} | "
             f"{'yes' if j['median_within']['stale'] else 'no'}, {'yes' if j['median_within']['lost'] else 'no'} | "
-            f"{j['diverged']} | {j['converged']} | {record.spread([x['startup_s'] for x in e], '{:.2f}')} |")
+            f"{j['diverged']} | {j['converged']} | {record.spread([x['startup_s'] for x in e], '{:.2f}')} | "
+            f"{record.spread([x['load'] for x in e], '{:.1f}')} |")
     own = [(c, [x["pattern_own_router"] for x in c["runs"] if "pattern_own_router" in x]) for c in results["cases"]]
     if any(runs for _, runs in own):
         lines += ["", "The pattern with the router in its own process (stale % / lost %):", ""]
