@@ -96,7 +96,7 @@ def register(sub: Any) -> None:
     p.add_argument("--serve", action="append", metavar="ENDPOINT",
                    help="be the run's router too: this process's session is a Zenoh router listening on ENDPOINT "
                         "(repeatable), which the agents connect to; no separate router on the per-tick path "
-                        "(docs/distributed.md, \"The collapse\"). Not with --connect/--listen")
+                        "(docs/distributed.md, \"The collapse at the machine's limit\"). Not with --connect/--listen")
     p.add_argument("--no-verdict-line", action="store_true", help=argparse.SUPPRESS)  # (formation run prints it)
     p.set_defaults(handler=cmd_coordinator)
 

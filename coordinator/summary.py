@@ -137,6 +137,7 @@ def realtime_tables(ids: Sequence[int], reports: dict[int, Report], command_late
             "overruns": int(r.stats.get("overruns", 0) or 0),
             "superseded_truths": int(r.stats.get("superseded_truths", 0) or 0),
             "stale_commands": stale_commands.get(i, 0),
+            "integrations": integrated.get(i, 0),  # the denominator of its stale-command fraction
             "stale_command_fraction": _fraction(stale_commands.get(i, 0), integrated.get(i, 0)),
         }
     lat = percentiles(*truth_all, command_latency_ms)

@@ -40,6 +40,8 @@ def check_timing(out: Path, ticks: int) -> dict[str, Any]:
     assert 0 <= t["lost_readings"] <= t["readings"]
     assert t["lost_reading_fraction"] == t["lost_readings"] / t["readings"]
     for agent in s["agents"].values():
+        assert agent["integrations"] == ticks
+        assert agent["stale_command_fraction"] == agent["stale_commands"] / agent["integrations"]
         assert 0 <= agent["stale_command_fraction"] <= 1
         assert 0 <= agent["lost_reading_fraction"] <= 1
     verdict = t["realtime_verdict"]
