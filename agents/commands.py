@@ -33,7 +33,8 @@ def register(sub: Any) -> None:
                     "spec once and forks one process per agent before any session is opened, so the start-up does "
                     "not grow with the imports. No agent outlives it (SIGINT/SIGTERM are forwarded to them, and "
                     "the kernel kills each if it dies, even by SIGKILL). Exits when they all have: 0 if each "
-                    "exited 0, else the first non-zero code. `formation run` starts its agents this way (not with --secure).",
+                    "exited 0, else the first non-zero code. `formation run` starts its agents this way (not "
+                    "with --secure).",
         epilog="Key expressions are namespaced by --run-id; see docs/protocol.md.")
     p.add_argument("spec", metavar="SPEC", help="formation spec file (.toml)")
     p.add_argument("--ids", metavar="N,M,...", help="the agents to run, comma-separated (default: every agent of SPEC)")
