@@ -4,7 +4,7 @@
 Usage (one command; the defaults are the issue's "must show" set)::
 
     python bench/realtime.py [--agents 20,10,4] [--hogs 0,2] [--pairs 5] [--seconds 15]
-                             [--own-router] [--overloaded 40] [--json FILE]
+                             [--own-router] [--router-in-coordinator] [--overloaded 40] [--json FILE]
 
 For every size and load (``--hogs``: that many busy loops at the same priority beside the run;
 4 agents is the paper's rectangle, which runs under the hogs; more is the ring of
@@ -13,7 +13,8 @@ For every size and load (``--hogs``: that many busy loops at the same priority b
 * ``pattern``: ``bench/realtime_pattern.py`` on the spec's own graph, the router in the
   coordinator's process (``--own-router`` adds a second pattern run with the router in its own
   process): the floor, what this machine can do with Zenoh and the same timing rules;
-* ``emulator``: ``formation run SPEC --mode realtime --no-record --quiet``.
+* ``emulator``: ``formation run SPEC --mode realtime --no-record --quiet`` (``--router-in-coordinator``
+  adds a second run with that flag: no router process).
 
 Each gives the stale-command fraction (integrations that used a command older than the tick) and
 the lost-reading fraction (readings with nothing new at the sampling instant); the emulator also
@@ -85,11 +86,11 @@ def graph_file(spec: Path) -> Path:
     return path
 
 
-def emulator(spec: Path, out: Path) -> dict[str, Any]:
+def emulator(spec: Path, out: Path, *extra: str) -> dict[str, Any]:
     before = cpu_time()
     done = subprocess.run([sys.executable, "-m", "formation", "run", str(spec), "--out", str(out), "--mode",
-                           "realtime", "--no-record", "--quiet"], capture_output=True, text=True, timeout=1800,
-                          check=False)
+                           "realtime", "--no-record", "--quiet", *extra], capture_output=True, text=True,
+                          timeout=1800, check=False)
     steal = stolen_since(before)
     path = out / "summary.json"
     if not path.exists():
@@ -157,6 +158,9 @@ def run_case(n: int, load: int, args: argparse.Namespace, tmp: Path) -> dict[str
             if args.own_router:
                 run["pattern_own_router"] = pattern(graph, ticks, "own")
             run["emulator"] = emulator(spec, tmp / f"out-{n}-{load}-{r}")
+            if args.router_in_coordinator:
+                run["emulator_router_in_coordinator"] = emulator(spec, tmp / f"out-{n}-{load}-{r}-rc",
+                                                                 "--router-in-coordinator")
         finally:
             for h in busy:
                 h.kill()
@@ -168,6 +172,8 @@ def run_case(n: int, load: int, args: argparse.Namespace, tmp: Path) -> dict[str
               f"{100 * e['lost']:6.2f} %{' DIVERGED at tick ' + str(e['diverged_at']) if e['diverged'] else ''}"
               f"   pattern stale {100 * p['stale']:6.2f} % lost {100 * p['lost']:6.2f} %"
               + (f"   (own router {100 * own['stale']:.2f} / {100 * own['lost']:.2f} %)" if own else "")
+              + (f"   (emulator, router in the coordinator: {100 * rc['stale']:.2f} / {100 * rc['lost']:.2f} %)"
+                 if (rc := run.get("emulator_router_in_coordinator")) else "")
               + f"   start-up {e['startup_s']:.2f} s   load {e['load']:.1f}   steal {record_steal(e['steal'])}",
               flush=True)
     return {"agents": n, "hogs": load, "ticks": ticks, "runs": runs, "judged": judge(runs)}
@@ -206,11 +212,14 @@ def report(results: dict[str, Any]) -> str:
             f"{'yes' if j['median_within']['stale'] else 'no'}, {'yes' if j['median_within']['lost'] else 'no'} | "
             f"{j['diverged']} | {j['converged']} | {record.spread([x['startup_s'] for x in e], '{:.2f}')} | "
             f"{record.spread([x['load'] for x in e], '{:.1f}')} |")
-    own = [(c, [x["pattern_own_router"] for x in c["runs"] if "pattern_own_router" in x]) for c in results["cases"]]
-    if any(runs for _, runs in own):
-        lines += ["", "The pattern with the router in its own process (stale % / lost %):", ""]
-        lines += [f"* {c['agents']} agents, {c['hogs']} hogs: {pct([x['stale'] for x in r])} / "
-                  f"{pct([x['lost'] for x in r])}" for c, r in own if r]
+    for key, title in (("pattern_own_router", "The pattern with the router in its own process"),
+                       ("emulator_router_in_coordinator", "The emulator with the router in the coordinator's "
+                                                          "process (`formation run --router-in-coordinator`)")):
+        other = [(c, [x[key] for x in c["runs"] if key in x]) for c in results["cases"]]
+        if any(runs for _, runs in other):
+            lines += ["", f"{title} (stale % / lost %):", ""]
+            lines += [f"* {c['agents']} agents, {c['hogs']} hogs: {pct([x['stale'] for x in r])} / "
+                      f"{pct([x['lost'] for x in r])}" for c, r in other if r]
     over = results.get("overloaded")
     if over:
         e = over["run"]
@@ -236,6 +245,9 @@ def main() -> int:
     parser.add_argument("--pairs", type=int, default=5, help="interleaved pairs per size and load (default 5)")
     parser.add_argument("--seconds", type=float, default=15.0, help="wall (= simulated) seconds per run")
     parser.add_argument("--own-router", action="store_true", help="also the pattern with its router in its own process")
+    parser.add_argument("--router-in-coordinator", action="store_true",
+                        help="also the emulator with its router in the coordinator's process (formation run "
+                             "--router-in-coordinator)")
     parser.add_argument("--overloaded", type=int, default=40, metavar="N",
                         help="end with one real-time run of N agents (default 40; 0: none)")
     parser.add_argument("--all-loads", action="store_true",

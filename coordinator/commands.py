@@ -23,7 +23,7 @@ def register(sub: Any) -> None:
     p = sub.add_parser(
         "run", help="run a spec distributed: a router, a coordinator and one OS process per agent",
         description="Run SPEC over Zenoh: start a router on a free loopback port (unless --connect is given), "
-                    "`formation coordinator` and one `formation agent --id N` process per agent; write "
+                    "`formation coordinator` and `formation agents` (one process per agent); write "
                     "DIR/summary.json (backend \"zenoh\"), DIR/trajectory.npz and DIR/recording.rrd. "
                     "Ctrl-C stops every process, keeps the outputs so far and exits 130; otherwise the exit "
                     "code is the coordinator's (3: an agent was lost with on_agent_loss = \"abort\").",
@@ -53,6 +53,9 @@ def register(sub: Any) -> None:
                         "each agent may publish only its own keys and query only its neighbours, only the "
                         "coordinator publishes the truth feed and receives commands (see docs/failure-modes.md)")
     add_router_tls_flags(p, "with --secure: ")
+    p.add_argument("--router-in-coordinator", action="store_true",
+                   help="no router process: the coordinator's own session is the run's router (formation coordinator "
+                        "--serve), one process fewer on every message's way; not with --connect or --secure")
     p.set_defaults(handler=cmd_run)
 
     p = sub.add_parser("router", help="run a Zenoh router (plain Python) until SIGINT/SIGTERM",
@@ -207,6 +210,9 @@ def cmd_run(args: argparse.Namespace) -> int:
         raise UsageError("--viewer: needs recording (drop --no-record)")
     if args.viewer is not None and args.spawn:
         raise UsageError("--viewer: give either --viewer URL or --spawn, not both")
+    if args.router_in_coordinator and (args.connect or args.secure):
+        raise UsageError("--router-in-coordinator: the run's own router is the coordinator; drop "
+                         f"{'--connect' if args.connect else '--secure'}")
     import uuid
 
     live_url = spawn_live_viewer() if args.spawn else args.viewer
@@ -214,14 +220,15 @@ def cmd_run(args: argparse.Namespace) -> int:
         spec_path=str(Path(args.spec)), out_dir=out, run_id=run_id, mode=args.mode or spec.run.mode,
         connect=args.connect, port=args.port, record=record, recording_id=str(uuid.uuid4()) if record else None,
         quiet=args.quiet, wait_agents_s=args.wait_agents, lease_ms=args.lease_ms, agent_ids=spec.ids,
-        live_url=live_url, secure=args.secure, tls=tls,
+        live_url=live_url, secure=args.secure, tls=tls, router_in_coordinator=args.router_in_coordinator,
         neighbours=run_neighbours(_analysis.model) if args.secure else {},
     )
     if launcher.mode == "realtime":
         from coordinator.launcher import overload_warning
         from coordinator.summary import cores
 
-        processes = len(spec.ids) + 1 + int(not args.connect) + int(record)  # agents, coordinator, router, recorder
+        router = not args.connect and not args.router_in_coordinator
+        processes = len(spec.ids) + 1 + int(router) + int(record)  # agents, coordinator, router, recorder
         warning = overload_warning(processes, spec.run.dt, cores())
         if warning is not None:
             print(warning, file=sys.stderr, flush=True)

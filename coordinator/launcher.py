@@ -107,6 +107,7 @@ class Launcher:
     secrets: Any = None  # transport.security.RunSecurity of a --secure run
     secrets_root: Path | None = None
     started_wall: float = 0.0  # time.time() at the start (parts older than this are not this run's)
+    router_in_coordinator: bool = False  # no router process: the coordinator serves (formation coordinator --serve)
 
     def _start(self, role: str, args: list[str], stderr: int | None = None) -> Child:
         proc = subprocess.Popen(formation_command(*args), stdin=subprocess.DEVNULL, stderr=stderr, process_group=0,
@@ -162,15 +163,20 @@ class Launcher:
         try:
             if self.secure:
                 self._write_secrets()
-            endpoint = self.connect if self.connect else self._start_router()
+            if self.router_in_coordinator:
+                endpoint = f"tcp/127.0.0.1:{self.port if self.port is not None else router_port()}"
+            else:
+                endpoint = self.connect if self.connect else self._start_router()
             common = self._piece_args(endpoint)
             if self.record:
                 live = ["--viewer", self.live_url] if self.live_url else []
                 rid = ["--recording-id", self.recording_id] if self.recording_id else []
                 self._start("recorder", ["recorder", self.spec_path, "--out", str(self.out_dir), *common, *rid, *live,
                                          *self._login_args(RECORDER_USER)])
+            session = (["--serve", endpoint, "--run-id", self.run_id, "--lease-ms", str(self.lease_ms)]
+                       if self.router_in_coordinator else common)
             coordinator_args = ["coordinator", self.spec_path, "--out", str(self.out_dir), "--mode", self.mode,
-                                "--wait-agents", f"{self.wait_agents_s:g}", *common, *self._login_args("coordinator"),
+                                "--wait-agents", f"{self.wait_agents_s:g}", *session, *self._login_args("coordinator"),
                                 "--recorder" if self.record else "--no-record", "--no-verdict-line"]
             if self.quiet:
                 coordinator_args.append("--quiet")

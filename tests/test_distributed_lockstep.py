@@ -209,3 +209,15 @@ def test_the_coordinator_as_the_router_equals_reference(tmp_path: Path) -> None:
     assert bad.returncode == 2
     assert bad.stderr.strip() == ("formation: error: --serve: the coordinator is then the router; "
                                   "drop --connect and --listen")
+
+
+def test_formation_run_with_the_router_in_the_coordinator_equals_reference(tmp_path: Path) -> None:
+    spec = write_spec(tmp_path, "rectangle_2d", ticks=200, loss={"probability": 0.2})
+    out = tmp_path / "out"
+    done = run(spec, out, "--router-in-coordinator")
+    assert done.returncode == 0, done.stderr
+    assert_matches_reference(spec, out)
+    bad = run(spec, tmp_path / "bad", "--router-in-coordinator", "--secure")
+    assert bad.returncode == 2
+    assert bad.stderr.strip() == ("formation: error: --router-in-coordinator: the run's own router is the "
+                                  "coordinator; drop --secure")
