@@ -3,7 +3,7 @@
 
 Usage (one command; the defaults are the issue's "must show" set)::
 
-    python bench/realtime.py [--agents 20,10,4] [--hogs 0,2] [--pairs 5] [--seconds 15]
+    python bench/realtime.py [--agents 20,10,4] [--hogs 0,2] [--pairs 5] [--seconds 15] [--rectangle-seconds 30]
                              [--own-router] [--router-in-coordinator] [--overloaded 40] [--json FILE]
 
 For every size and load (``--hogs``: that many busy loops at the same priority beside the run;
@@ -147,7 +147,7 @@ def judge(runs: list[dict[str, Any]]) -> dict[str, Any]:
 
 
 def run_case(n: int, load: int, args: argparse.Namespace, tmp: Path) -> dict[str, Any]:
-    ticks = round(args.seconds / DT)
+    ticks = round((args.rectangle_seconds if n == 4 else args.seconds) / DT)
     spec = spec_for(n, ticks, tmp)
     graph = graph_file(spec)
     runs: list[dict[str, Any]] = []
@@ -235,7 +235,8 @@ def markdown(doc: dict[str, Any]) -> str:
             "Stale commands and lost readings at dt = 0.01 s, min / median / max over interleaved pairs: the "
             "minimal push pattern (`bench/realtime_pattern.py`, the router in the coordinator's process) and "
             "then the emulator. *Within*: emulator <= max(1.5 x pattern, pattern + 2 points) in a pair; for "
-            "the medians + 1 point.\n\n" + report(doc["results"]))
+            "the medians + 1 point. Where the pattern itself is far above 1 %, the machine had no room for "
+            "either and the criteria say little (see the load average).\n\n" + report(doc["results"]))
 
 
 def main() -> int:
@@ -243,7 +244,9 @@ def main() -> int:
     parser.add_argument("--agents", default="20,10,4", help="sizes: 4 is the rectangle, 5 or more the ring")
     parser.add_argument("--hogs", default="0,2", help="loads: busy loops beside the run (default 0,2)")
     parser.add_argument("--pairs", type=int, default=5, help="interleaved pairs per size and load (default 5)")
-    parser.add_argument("--seconds", type=float, default=15.0, help="wall (= simulated) seconds per run")
+    parser.add_argument("--seconds", type=float, default=15.0, help="wall (= simulated) seconds per run of a ring")
+    parser.add_argument("--rectangle-seconds", type=float, default=30.0,
+                        help="seconds per run of the rectangle (default 30: the reference converges by then)")
     parser.add_argument("--own-router", action="store_true", help="also the pattern with its router in its own process")
     parser.add_argument("--router-in-coordinator", action="store_true",
                         help="also the emulator with its router in the coordinator's process (formation run "
@@ -262,6 +265,8 @@ def main() -> int:
         parser.error(f"--pairs: expected an integer >= 1, got {args.pairs}")
     if not args.seconds > 1.0:
         parser.error(f"--seconds: expected a number > 1, got {args.seconds:g}")
+    if not args.rectangle_seconds > 1.0:
+        parser.error(f"--rectangle-seconds: expected a number > 1, got {args.rectangle_seconds:g}")
     if args.overloaded and args.overloaded < 5:
         parser.error(f"--overloaded: expected 0 or at least 5 agents, got {args.overloaded}")
     results: dict[str, Any] = {"dt": DT, "seconds": args.seconds, "cases": []}
