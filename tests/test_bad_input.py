@@ -46,6 +46,7 @@ ARGS: dict[str, list[str]] = {
     "run": ["--out", "{out}"],
     "coordinator": ["--out", "{out}"],
     "agent": ["--id", "1"],  # (an agent writes nothing)
+    "agents": [],  # (nor do they; the spec is refused before any fork)
     "recorder": ["--out", "{out}"],
     "sweep": ["--out", "{out}", "--noise", "0,0.01", "--seeds", "2"],
     "compose": ["--out", "{out}"],
