@@ -1,9 +1,13 @@
 """One agent process: the thin Zenoh shell around :class:`protocol.agent.AgentCore`.
 
-Every input arrives in a Zenoh callback; the shell hands it to the core under one lock and carries
-out what the core returns, still inside the callback (a thread hand-off per message measured
-15-20 % of a lockstep tick: ``bench/zenoh_pattern.py --design push`` vs ``push-queue``). The main
-thread sleeps until the core's next deadline or a housekeeping period. Before it announces itself
+The neighbours' positions, queries and control messages arrive in Zenoh callbacks; the shell hands
+each to the core under one lock and carries out what the core returns, still inside the callback
+(a thread hand-off per message measured 15-20 % of a lockstep tick: ``bench/zenoh_pattern.py
+--design push`` vs ``push-queue``). The truth comes on a ring channel, read by a thread of the
+shell's own that takes the newest truth first (no queue keeps work for a tick a newer truth
+superseded) and, in real time, waits for the round's sampling instant itself; the main thread
+sleeps until the core's next deadline (lockstep's recovery) or a housekeeping period
+(docs/distributed.md, "The collapse at the machine's limit"). Before it announces itself
 (token ``alive/agent/<i>``) the agent pings every neighbour's queryable until it answers: a
 neighbour declares its subscriptions before its queryable, so it then hears this agent too.
 """
@@ -13,6 +17,7 @@ from __future__ import annotations
 import contextlib
 import gc
 import itertools
+import math
 import os
 import signal
 import socket
@@ -63,6 +68,12 @@ def dropped_samples(agent_id: int, value: str) -> frozenset[tuple[int, int]]:
     return frozenset(drops)
 
 
+#: Depth of the truth's ring channel (when it is full the oldest sample is dropped). Its reader
+#: takes every truth waiting, newest first, so that none a newer one superseded is worked on; a
+#: flood of garbage on the key fills it (a valid truth lost there is re-sent in lockstep).
+TRUTH_RING = 256
+
+
 @dataclass(frozen=True)
 class AgentConfig:
     """How one agent process runs (built from the CLI by :mod:`agents.commands`)."""
@@ -94,6 +105,9 @@ class AgentProcess:
         self.query_ids = itertools.count()
         self.lock = threading.Lock()
         self.turns = Turns(self.core, self.lock, self._dispatch, lambda: router_reachable(session), HOUSEKEEPING_S)
+        #: notified (under the lock) after every dispatch: the truth thread waits on it for the sampling
+        #: instant of a real-time round (a round that completes in a position's callback ends the wait)
+        self.sampled = threading.Condition(self.lock)
         self.exit: Exit | None = None
         #: set (under the lock) when :meth:`run` is over: the caller closes the session next, and a
         #: callback still in flight must not put on it ("session closed", printed by zenoh-python)
@@ -116,6 +130,7 @@ class AgentProcess:
                 self.exit = out
                 self.turns.wake.set()
         self.turns.moved()
+        self.sampled.notify()
 
     def _feed(self, handler: Any, *args: Any) -> None:
         with self.lock:
@@ -124,10 +139,56 @@ class AgentProcess:
     # The hot callbacks call the core directly, and skip the dispatch when the core returned
     # nothing: a sample that completes no tick does not move the core's deadline either.
 
+    def _read_truths(self, subscriber: Any) -> None:
+        """The truth thread: block on the truth's ring channel, take every truth waiting there and hand
+        them to the core newest first, so that a truth a newer one superseded costs only its decoding
+        (the core drops it: ``stats.superseded_truths``). In real time it then waits, here, for the
+        round's sampling instant (:meth:`_await_sampling`), so no other thread wakes for it. Ends when
+        the session closes."""
+        import zenoh
+
+        recv, try_recv, core = subscriber.recv, subscriber.try_recv, self.core
+        waiting: list[zenoh.Sample] = []
+        while True:
+            try:
+                batch = waiting or [recv()]
+                while (newer := try_recv()) is not None:
+                    batch.append(newer)
+            except zenoh.ZError:
+                return
+            payloads = [sample.payload.to_bytes() for sample in reversed(batch)]
+            with self.lock:
+                now = time.perf_counter()
+                for data in payloads:
+                    self._dispatch(core.on_truth(data, now))
+            waiting = self._await_sampling(try_recv) if core.view().samples_at_instant else []
+
     def _on_truth(self, sample: zenoh.Sample) -> None:
         data = sample.payload.to_bytes()
         with self.lock:
             self._dispatch(self.core.on_truth(data, time.perf_counter()))
+
+    def _await_sampling(self, try_recv: Any) -> list[zenoh.Sample]:
+        """Real time: wait until the round of the truth just handed in is sampled, by a position's
+        callback (every reading in) or here at its instant. Truths that came meanwhile supersede the
+        round: they are returned with it unsampled, for the caller to hand in next (else [])."""
+        core, lock = self.core, self.lock
+        self.turns.deadlines = False  # (this thread keeps them: the main thread wakes only for housekeeping)
+        with lock:
+            while (deadline := core.next_deadline()) != math.inf and not self.closed:
+                left = deadline - time.perf_counter()
+                if left > 0:
+                    self.sampled.wait(left)
+                    continue
+                lock.release()  # (the channel needs no lock of ours; keep the hold short)
+                try:
+                    newer = try_recv()
+                finally:
+                    lock.acquire()
+                if newer is not None:
+                    return [newer]
+                self._dispatch(core.on_deadline(time.perf_counter()))
+        return []
 
     def _on_position(self, slot: int, sample: zenoh.Sample) -> None:
         data = sample.payload.to_bytes()
@@ -184,7 +245,9 @@ class AgentProcess:
         for slot, j in enumerate(neighbour_ids):  # subscriptions before the queryable (see the docstring)
             on_position = self._on_position_dropping if self.drops else self._on_position
             s.declare_subscriber(keys.position(j), partial(on_position, slot))
-        s.declare_subscriber(keys.truth(i), self._on_truth)
+        # the truth: a ring channel read by one thread of ours, newest first (docs/distributed.md, "The collapse")
+        truths = s.declare_subscriber(keys.truth(i), zenoh.handlers.RingChannel(TRUTH_RING))
+        threading.Thread(target=self._read_truths, args=(truths,), name="truths", daemon=True).start()
         s.declare_subscriber(keys.control, lambda sample: self._feed(core.on_control, sample.payload.to_bytes()))
         s.declare_queryable(keys.position(i), self._on_query)
         watch_tokens(s, keys.alive_coordinator, self._on_coordinator)

@@ -51,8 +51,8 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
-from realtime import Watch, descendants
 from soak import sigterm_as_interrupt, stop_run
+from watch import Watch, descendants
 
 from coordinator.launcher import new_run_id
 from formation.errors import SpecError

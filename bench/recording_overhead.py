@@ -28,7 +28,7 @@ import threading
 from pathlib import Path
 from typing import Any
 
-from realtime import descendants, role
+from watch import descendants, role
 
 from recording.recorder import resident_mb
 

@@ -3,10 +3,11 @@
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 from typing import Any
 
-from formation.errors import RunError, UsageError
+from formation.errors import FormationError, RunError, UsageError
 from formation.extensions import load_recorder
 from formation.spec import MODES
 from transport.flags import add_record_flags, add_router_tls_flags, add_session_flags, require_recording, secure_options
@@ -24,7 +25,7 @@ def register(sub: Any) -> None:
     p = sub.add_parser(
         "run", help="run a spec distributed: a router, a coordinator and one OS process per agent",
         description="Run SPEC over Zenoh: start a router on a free loopback port (unless --connect is given), "
-                    "`formation coordinator` and one `formation agent --id N` process per agent; write "
+                    "`formation coordinator` and `formation agents` (one process per agent); write "
                     "DIR/summary.json (backend \"zenoh\"), DIR/trajectory.npz and DIR/recording.rrd. "
                     "Ctrl-C stops every process, keeps the outputs so far and exits 130 (143 for SIGTERM); "
                     "otherwise the exit code is the coordinator's (3: an agent was lost with "
@@ -60,6 +61,9 @@ def register(sub: Any) -> None:
                         "(needs the recording: its world truth; docs/ros2.md)")
     p.add_argument("--ros2-domain", type=int, default=None, metavar="N",
                    help="with --ros2: the ROS domain id 0-232 (default: $ROS_DOMAIN_ID, else 0)")
+    p.add_argument("--router-in-coordinator", action="store_true",
+                   help="no router process: the coordinator's own session is the run's router (formation coordinator "
+                        "--serve), one process fewer on every message's way; not with --connect or --secure")
     p.set_defaults(handler=cmd_run)
 
     p = sub.add_parser("router", help="run a Zenoh router (plain Python) until SIGINT/SIGTERM",
@@ -100,6 +104,11 @@ def register(sub: Any) -> None:
                    help="wait (like for the agents) for `formation recorder` of the run before tick 0, and let it "
                         "finish the recording before reporting completion (a recorder that is up anyway is used too)")
     p.add_argument("--quiet", action="store_true", help="no progress bar and no summary table")
+    p.add_argument("--serve", action="append", metavar="ENDPOINT",
+                   help="be the run's router too: this process's session is a Zenoh router listening on ENDPOINT "
+                        "(repeatable), which the agents connect to; no separate router on the per-tick path "
+                        "(docs/distributed.md, \"The collapse at the machine's limit\"). Not with --connect/--listen")
+    p.add_argument("--no-verdict-line", action="store_true", help=argparse.SUPPRESS)  # (formation run prints it)
     p.set_defaults(handler=cmd_coordinator)
 
 
@@ -130,7 +139,15 @@ def cmd_coordinator(args: argparse.Namespace) -> int:
     _positive(args.tick_timeout, "--tick-timeout")
     positive_int(args.stride, "--stride")
     keys = KeySpace(check_run_id(args.run_id))
-    options = secure_options(client_options(args.connect, args.listen, args.lease_ms, args.connect_timeout), args)
+    if args.serve and (args.connect or args.listen):
+        raise UsageError("--serve: the coordinator is then the router; drop --connect and --listen")
+    if args.serve:
+        from transport.session import router_options
+
+        options = router_options(args.serve, args.lease_ms)
+    else:
+        options = secure_options(client_options(args.connect, args.listen, args.lease_ms, args.connect_timeout),
+                                 args)
     spec, analysis = load_checked_spec(args.spec)
     out = prepare_out_dir(args.out)
     write_spec_copy(out, args.spec)  # the output directory is self-contained (formation plot DIR)
@@ -140,8 +157,25 @@ def cmd_coordinator(args: argparse.Namespace) -> int:
     config = CoordinatorConfig(keys=keys, mode=args.mode or spec.run.mode, out_dir=out, wait_agents_s=args.wait_agents,
                                tick_timeout_s=args.tick_timeout, quiet=args.quiet, stride=args.stride,
                                recorder=args.recorder and not args.no_record)
-    with open_session(options) as session:  # (closed whatever happens)
-        return CoordinatorProcess(analysis, config, session).run()
+    try:
+        with open_session(options) as session:  # (closed whatever happens)
+            code = CoordinatorProcess(analysis, config, session).run()
+    except FormationError as err:  # (reported here, so that the verdict line still comes last)
+        print(f"formation: error: {err}", file=sys.stderr)
+        code = err.exit_code
+    if not args.no_verdict_line:
+        print_verdict_line(out, keys.run_id)
+    return code
+
+
+def print_verdict_line(out: Path, run_id: str) -> None:
+    """Print the ``real time not held: ...`` line of a real-time run of ``run_id`` whose
+    ``summary.json`` in ``out`` says it did not hold (stderr; nothing otherwise)."""
+    from coordinator.outputs import verdict_line
+
+    line = verdict_line(out, run_id)
+    if line is not None:
+        print(line, file=sys.stderr, flush=True)
 
 
 def _run_tls(args: argparse.Namespace) -> Any:
@@ -210,6 +244,9 @@ def cmd_run(args: argparse.Namespace) -> int:
         raise UsageError("--viewer: needs recording (drop --no-record)")
     if args.viewer is not None and args.spawn:
         raise UsageError("--viewer: give either --viewer URL or --spawn, not both")
+    if args.router_in_coordinator and (args.connect or args.secure):
+        raise UsageError("--router-in-coordinator: the run's own router is the coordinator; drop "
+                         f"{'--connect' if args.connect else '--secure'}")
     import uuid
 
     live_url = spawn_live_viewer() if args.spawn else args.viewer
@@ -217,9 +254,18 @@ def cmd_run(args: argparse.Namespace) -> int:
         spec_path=str(Path(args.spec)), out_dir=out, run_id=run_id, mode=args.mode or spec.run.mode,
         connect=args.connect, port=args.port, record=record, recording_id=str(uuid.uuid4()) if record else None,
         quiet=args.quiet, wait_agents_s=args.wait_agents, lease_ms=args.lease_ms, agent_ids=spec.ids,
-        live_url=live_url, secure=args.secure, tls=tls,
+        live_url=live_url, secure=args.secure, tls=tls, router_in_coordinator=args.router_in_coordinator,
         neighbours=run_neighbours(_analysis.model) if args.secure else {}, ros2_domain=ros2_domain,
     )
+    if launcher.mode == "realtime":
+        from coordinator.launcher import overload_warning
+        from coordinator.summary import cores
+
+        router = not args.connect and not args.router_in_coordinator
+        processes = len(spec.ids) + 1 + int(router) + int(record)  # agents, coordinator, router, recorder
+        warning = overload_warning(processes, spec.run.dt, cores())
+        if warning is not None:
+            print(warning, file=sys.stderr, flush=True)
     from formation.trajectory_stream import salvage
 
     try:
@@ -228,4 +274,5 @@ def cmd_run(args: argparse.Namespace) -> int:
         salvage(out)  # trajectory.stream, whose rows (at most FLUSH_S behind) become trajectory.npz
     if record:
         load_recorder("salvage", "formation run")(out, "formation run")
+    print_verdict_line(out, run_id)
     return code

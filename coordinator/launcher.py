@@ -1,8 +1,12 @@
 """``formation run``: start a router, the coordinator and one process per agent, and clean up.
 
 The children are exactly the public commands (``formation router``, ``formation coordinator
-SPEC ...``, ``formation agent SPEC --id N ...``) started with :mod:`subprocess` (never a fork of
-a process holding a Zenoh session), so what runs here is what runs in containers.
+SPEC ...``, ``formation agents SPEC ...``) started with :mod:`subprocess` (never a fork of a
+process holding a Zenoh session), so what runs here is what runs in containers. ``formation
+agents`` imports and checks the spec once and forks one process per agent, each with its own
+session, before opening any (:class:`transport.processes.ForkedChildren`): 100 interpreters
+importing the same modules on 2 cores took 17-21 s to reach tick 0. With ``--secure`` each agent
+has its own credentials and is its own ``formation agent SPEC --id N``.
 
 Process handling:
 
@@ -107,6 +111,7 @@ class Launcher:
     secrets: Any = None  # transport.security.RunSecurity of a --secure run
     secrets_root: Path | None = None
     started_wall: float = 0.0  # time.time() at the start (parts older than this are not this run's)
+    router_in_coordinator: bool = False  # no router process: the coordinator serves (formation coordinator --serve)
 
     def _start(self, role: str, args: list[str], stderr: int | None = None, stdout: int | None = None) -> Child:
         proc = subprocess.Popen(formation_command(*args), stdin=subprocess.DEVNULL, stdout=stdout, stderr=stderr,
@@ -182,7 +187,10 @@ class Launcher:
         try:
             if self.secure:
                 self._write_secrets()
-            endpoint = self.connect if self.connect else self._start_router()
+            if self.router_in_coordinator:
+                endpoint = f"tcp/127.0.0.1:{self.port if self.port is not None else router_port()}"
+            else:
+                endpoint = self.connect if self.connect else self._start_router()
             common = self._piece_args(endpoint)
             if self.ros2_domain is not None:  # (first, and awaited: it hears every tick from tick 0)
                 self._start_ros2(common)
@@ -191,16 +199,21 @@ class Launcher:
                 rid = ["--recording-id", self.recording_id] if self.recording_id else []
                 self._start("recorder", ["recorder", self.spec_path, "--out", str(self.out_dir), *common, *rid, *live,
                                          *self._login_args(RECORDER_USER)])
+            session = (["--serve", endpoint, "--run-id", self.run_id, "--lease-ms", str(self.lease_ms)]
+                       if self.router_in_coordinator else common)
             coordinator_args = ["coordinator", self.spec_path, "--out", str(self.out_dir), "--mode", self.mode,
-                                "--wait-agents", f"{self.wait_agents_s:g}", *common, *self._login_args("coordinator"),
-                                "--recorder" if self.record else "--no-record"]
+                                "--wait-agents", f"{self.wait_agents_s:g}", *session, *self._login_args("coordinator"),
+                                "--recorder" if self.record else "--no-record", "--no-verdict-line"]
             if self.quiet:
                 coordinator_args.append("--quiet")
             coordinator = self._start("coordinator", coordinator_args)
             no_telemetry = [] if self.record else ["--no-record"]
-            for agent_id in self.agent_ids:
-                self._start(f"agent-{agent_id}", ["agent", self.spec_path, "--id", str(agent_id), *common,
-                                                  *no_telemetry, *self._login_args(f"agent-{agent_id}")])
+            if self.secrets is None:  # one pre-imported parent forks them all (`formation agents`)
+                self._start("agents", ["agents", self.spec_path, *common, *no_telemetry])
+            else:  # each with its own credentials
+                for agent_id in self.agent_ids:
+                    self._start(f"agent-{agent_id}", ["agent", self.spec_path, "--id", str(agent_id), *common,
+                                                      *no_telemetry, *self._login_args(f"agent-{agent_id}")])
             return self._supervise(coordinator)
         except KeyboardInterrupt:
             return 128 + self.last_signal
@@ -291,6 +304,26 @@ def _kill_all(children: list[Child]) -> None:
         c.proc.wait()
         if c.proc.stderr is not None:
             c.proc.stderr.close()
+
+
+#: CPU one process of a real-time run takes per tick (s), whatever the period: its messages and
+#: wake-ups. Measured with bench/realtime.py's watcher on the 2-core development VM: 12.5 ms for
+#: the 22 processes of a 20-agent run, 5.5 ms for the 13 of a 10-agent run (0.42-0.57 ms each).
+PROCESS_TICK_CPU_S = 0.5e-3
+
+
+def overload_warning(processes: int, dt: float, n_cores: int) -> str | None:
+    """The warning line for a real-time run of ``processes`` on this host's ``n_cores`` at period
+    ``dt`` (s) when they plainly cannot keep it: ``processes`` x :data:`PROCESS_TICK_CPU_S` is
+    more CPU per tick than the cores have in one period; None otherwise."""
+    need = processes * PROCESS_TICK_CPU_S
+    have = n_cores * dt
+    if need <= have:
+        return None
+    return (f"formation run: warning: real time cannot hold here: {processes} processes need about "
+            f"{1e3 * need:.3g} ms of CPU per tick ({1e3 * PROCESS_TICK_CPU_S:g} ms each, measured), more than "
+            f"the {1e3 * have:.3g} ms that {n_cores} cores have in a period of {1e3 * dt:g} ms; expect stale "
+            "commands (fewer agents per host, more hosts, or a longer dt)")
 
 
 def new_run_id() -> str:

@@ -126,26 +126,39 @@ class AgentTiming(TypedDict):
     sample_wait_ms: Percentiles
     stale_readings: int
     lost_readings: int
-    readings: int
+    readings: int  # the denominator of lost_reading_fraction
     lost_reading_fraction: float | None  # lost_readings / readings
-    overruns: int
+    overruns: int  # ticks whose sampling instant never came (a newer truth superseded them)
+    superseded_truths: int  # truths that came after a newer one: decoded, not worked on
     stale_commands: int
-    stale_command_fraction: float | None  # stale_commands / the ticks the agent was integrated
-    integrated_ticks: NotRequired[int]
+    integrations: int  # the denominator of stale_command_fraction: the agent's integrations carried out
+    stale_command_fraction: float | None  # stale_commands / integrations
+
+
+class CommandLag(TypedDict):
+    """The age of the commands integrated, in control periods (0: the tick's own command)."""
+
+    median: float
+    p99: float
+    max: float
+    median_stale: float  # the median of the ages of at least one period
 
 
 class Timing(TypedDict):
-    """The run's real-time figures over every agent."""
+    """The run's real-time figures over every agent, and the verdict on them."""
 
-    stale_command_fraction: float | None
-    lost_reading_fraction: float | None
+    stale_command_fraction: float | None  # stale_commands / integrations
+    stale_commands: int
+    integrations: int  # the agents' integrations carried out (not frozen)
+    lost_reading_fraction: float | None  # lost_readings / readings
+    lost_readings: int
+    readings: int
+    command_lag_periods: CommandLag
     reading_age_ms: Percentiles
-    stale_commands: NotRequired[int]
-    integrated_ticks: NotRequired[int]  # the denominator of stale_command_fraction
-    lost_readings: NotRequired[int]
-    readings: NotRequired[int]  # the denominator of lost_reading_fraction
-    realtime_held: NotRequired[bool]
-    realtime_verdict: NotRequired[str]
+    processes: int  # the run's processes on the coordinator's host
+    cores: int  # that host's cores
+    realtime_held: bool  # whether at most 1 % of the commands were stale and of the readings lost
+    realtime_verdict: str  # one sentence saying so, with the fractions, the processes and the cores
 
 
 class Jitter(TypedDict):

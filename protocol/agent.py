@@ -117,13 +117,15 @@ NO_PROCESS = Identity(0, 0, "")
 @dataclass(frozen=True)
 class AgentView:
     """What the shell reads of the core: its neighbours (slot order), how the run ended for it
-    (``ended``: the coordinator's ``end`` or ``abort``, None while it runs), and the layout of the
-    neighbours' position records (``d`` dims, ``exchange_lengths`` floats of exchange each)."""
+    (``ended``: the coordinator's ``end`` or ``abort``, None while it runs), the layout of the
+    neighbours' position records (``d`` dims, ``exchange_lengths`` floats of exchange each), and
+    whether a round is sampled at an instant after its truth (real time: the shell waits for it)."""
 
     neighbour_ids: tuple[int, ...]
     ended: str | None
     d: int
     exchange_lengths: tuple[int, ...]
+    samples_at_instant: bool = False
 
 
 @dataclass
@@ -137,6 +139,7 @@ class AgentStats:
     rounds: int = 0
     stale: int = 0  # real time: readings taken from a sample older than wanted
     skipped: int = 0  # real time: ticks whose sampling instant never came (superseded by the next truth)
+    superseded_truths: int = 0  # real time: truths that came after a newer one (the shell hands them in newest first)
     readings: int = 0  # readings taken (rounds x neighbours)
     truth_latency_ms: Samples = field(default_factory=Samples)
     reading_age_ms: Samples = field(default_factory=Samples)
@@ -189,6 +192,17 @@ class LockstepRounds:
         self.recover_at = math.inf
         self.backoff = RECOVER_AFTER_S
 
+    #: the shell need not wait for a sampling instant after a truth (the round completes on the samples)
+    instant = False
+
+    def older_truth(self, core: AgentCore, k: int) -> None:
+        """Truth ``k`` came again (the coordinator missed our command, or a neighbour our position):
+        publish them again."""
+        if k == core.newest:
+            core.out.append(Publish("position", core.history[k]))
+            if k == core.last_command_tick and core.last_command is not None:
+                core.out.append(Publish("command", core.last_command))
+
     def start(self, core: AgentCore, k: int, now: float) -> None:
         self.tick, self.need, self.waiting = k, max(k - core.tau, 0), True
         self.backoff = RECOVER_AFTER_S
@@ -225,13 +239,6 @@ class LockstepRounds:
     def deadline(self) -> float:
         return self.recover_at
 
-    def truth_again(self, core: AgentCore, k: int) -> None:
-        """The newest truth came again: the coordinator missed the command (or a neighbour the position)."""
-        if k == core.newest:
-            core.out.append(Publish("position", core.history[k]))
-            if k == core.last_command_tick and core.last_command is not None:
-                core.out.append(Publish("command", core.last_command))
-
     def truth_latency(self, core: AgentCore, sent: float, now: float) -> None:
         """A new truth, sent at wall time ``sent``, arrived at ``now`` (lockstep does not time it)."""
 
@@ -267,6 +274,13 @@ class RealtimeRounds:
         self.open = False
         self.opened_at = 0.0
         self.sample_at = math.inf
+
+    #: the round of a truth is sampled at an instant (the shell's truth thread waits for it)
+    instant = True
+
+    def older_truth(self, core: AgentCore, k: int) -> None:
+        """Truth ``k`` came after a newer one (the shell hands a batch in newest first): nothing to do."""
+        core.stats.superseded_truths += 1
 
     def start(self, core: AgentCore, k: int, now: float) -> None:
         """Tick ``k``'s truth arrived at ``now`` (monotonic)."""
@@ -317,9 +331,6 @@ class RealtimeRounds:
             stats.reading_age_ms.push(1e3 * (wall - msg.sent))
         stats.sample_wait_ms.push(1e3 * (now - self.opened_at))
         core.act(self.tick, taken, arrived, now)
-
-    def truth_again(self, core: AgentCore, k: int) -> None:
-        """An older truth came late: nothing to do (the newest one is being worked on)."""
 
     def truth_latency(self, core: AgentCore, sent: float, now: float) -> None:
         core.truth_latency_ms = 1e3 * (now + core.wall_offset - sent)
@@ -414,7 +425,8 @@ class AgentCore:
 
     def view(self) -> AgentView:
         """What the shell may read of the core."""
-        return AgentView(self.neighbour_ids, self.ended, self.d, tuple(self.exchange_lengths))
+        return AgentView(self.neighbour_ids, self.ended, self.d, tuple(self.exchange_lengths),
+                         self.rounds is not None and self.rounds.instant)
 
     def _take(self) -> list[Output]:
         out, self.out = self.out, []
@@ -442,7 +454,7 @@ class AgentCore:
             self.stats.rejected += 1
             return []
         if k <= self.newest:
-            rounds.truth_again(self, k)
+            rounds.older_truth(self, k)
             return self._take()
         rounds.truth_latency(self, msg.sent, now)
         if msg.lost:
@@ -642,6 +654,7 @@ class AgentCore:
         stats: dict[str, Any] = {
             "rounds": s.rounds, "retries": s.retries, "recovered": s.recovered,
             "refused_queries": s.refused_queries, "stale": s.stale, "overruns": s.skipped, "readings": s.readings,
+            "superseded_truths": s.superseded_truths,
         }
         if self.rounds is not None:
             stats |= self.rounds.report(s)

@@ -70,12 +70,15 @@ def test_rectangle_equals_reference_in_distinct_processes(tmp_path: Path) -> Non
     s = summary(out)
     procs = s["processes"]
     agent_pids = [procs[f"agent-{i}"]["pid"] for i in (1, 2, 3, 4)]
-    # one OS process per agent, none of them the coordinator; all children of the launcher
+    # one OS process per agent, none of them the coordinator; all forked by one parent (`formation
+    # agents`), which is itself, like the coordinator, a child of the launcher (the test's process)
     assert len(set(agent_pids)) == 4
     assert procs["coordinator"]["pid"] not in agent_pids
-    launcher = {procs["coordinator"]["ppid"]} | {procs[f"agent-{i}"]["ppid"] for i in (1, 2, 3, 4)}
-    assert len(launcher) == 1
-    assert launcher.isdisjoint(agent_pids)
+    forker = {procs[f"agent-{i}"]["ppid"] for i in (1, 2, 3, 4)}
+    assert len(forker) == 1
+    assert forker.isdisjoint(agent_pids)
+    assert procs["coordinator"]["pid"] not in forker
+    assert procs["coordinator"]["ppid"] not in forker  # (the coordinator is not one of them)
     assert s["rejected_messages"] == {"coordinator": 0, "agent-1": 0, "agent-2": 0, "agent-3": 0, "agent-4": 0}
     assert not [p for p in [*agent_pids, procs["coordinator"]["pid"]] if alive(p)]
 
@@ -227,3 +230,42 @@ def test_a_strided_trajectory_keeps_every_nth_tick_and_the_last(tmp_path: Path) 
     np.testing.assert_array_equal(t, ref.t[kept])
     assert not (out / "trajectory.stream").exists()
     assert summary(out)["ticks"] == 210
+
+
+def test_the_coordinator_as_the_router_equals_reference(tmp_path: Path) -> None:
+    """``formation coordinator --serve EP``: no router process; the agents connect to the coordinator."""
+    spec = write_spec(tmp_path, "rectangle_2d", ticks=200, noise={"position_sigma": 0.05}, delay={"steps": 2})
+    out = tmp_path / "out"
+    run_id = new_run_id("serve")
+    endpoint = f"tcp/127.0.0.1:{free_port(within=PORT_RANGE)}"
+    agents = subprocess.Popen(formation("agents", str(spec), "--connect", endpoint, "--run-id", run_id),
+                              stderr=subprocess.PIPE, text=True)
+    try:
+        done = subprocess.run(formation("coordinator", str(spec), "--out", str(out), "--serve", endpoint,
+                                        "--run-id", run_id, "--quiet"),
+                              capture_output=True, text=True, timeout=120, check=False)
+        _, err = agents.communicate(timeout=60)
+    finally:
+        if agents.poll() is None:
+            agents.kill()
+            agents.wait()
+    assert done.returncode == 0, done.stderr
+    assert agents.returncode == 0, err
+    assert_matches_reference(spec, out)
+    bad = subprocess.run(formation("coordinator", str(spec), "--out", str(tmp_path / "bad"), "--serve", endpoint,
+                                   "--connect", endpoint), capture_output=True, text=True, timeout=60, check=False)
+    assert bad.returncode == 2
+    assert bad.stderr.strip() == ("formation: error: --serve: the coordinator is then the router; "
+                                  "drop --connect and --listen")
+
+
+def test_formation_run_with_the_router_in_the_coordinator_equals_reference(tmp_path: Path) -> None:
+    spec = write_spec(tmp_path, "rectangle_2d", ticks=200, loss={"probability": 0.2})
+    out = tmp_path / "out"
+    done = run(spec, out, "--router-in-coordinator")
+    assert done.returncode == 0, done.stderr
+    assert_matches_reference(spec, out)
+    bad = run(spec, tmp_path / "bad", "--router-in-coordinator", "--secure")
+    assert bad.returncode == 2
+    assert bad.stderr.strip() == ("formation: error: --router-in-coordinator: the run's own router is the "
+                                  "coordinator; drop --secure")
