@@ -41,24 +41,11 @@ from formation.plugins import load_spec
 from formation.reference import simulate
 from recording.viewer import stop
 from transport.keys import KeySpace
-from transport.processes import die_with_parent, free_port
+from transport.processes import children, die_with_parent, free_port
 
 SPEC = record.ROOT / "specs" / "rectangle_2d.toml"
 PORTS = (26000, 26399)
 LIMIT_S = 0.5
-
-
-def children(pid: int) -> list[int]:
-    out = []
-    for entry in Path("/proc").iterdir():
-        if entry.name.isdigit():
-            try:
-                stat = (entry / "stat").read_text()
-            except OSError:
-                continue
-            if int(stat[stat.rfind(")") + 2:].split()[1]) == pid:
-                out.append(int(entry.name))
-    return out
 
 
 def coordinator_of(run: int, timeout: float = 60.0) -> int:

@@ -96,7 +96,7 @@ def emulator(spec: Path, out: Path) -> dict[str, Any]:
 
 
 def graph_file(spec: Path) -> Path:
-    """The spec's neighbour lists (0-based, ascending id order) as JSON, for ``zenoh_pattern.py --graph``."""
+    """The spec's neighbour lists (0-based, ascending id order) as JSON, for the bare patterns' ``--graph``."""
     model = compile_model(load_spec(spec))
     lists = [[int(j) for j in model.slot_index[i][model.slot_valid[i]]] for i in range(model.n)]
     path = spec.with_suffix(".graph.json")

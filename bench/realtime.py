@@ -45,10 +45,9 @@ from typing import Any
 
 import record
 from formations import ring_spec
+from lockstep import graph_file
 
 from coordinator.steal import cpu_time, stolen_since
-from formation.model import compile_model
-from formation.plugins import load_spec
 
 ROOT = Path(__file__).resolve().parent.parent
 DT = 0.01
@@ -74,15 +73,6 @@ def spec_for(n: int, ticks: int, tmp: Path) -> Path:
     else:
         text = ring_spec(n, ticks, DT)
     path.write_text(text)
-    return path
-
-
-def graph_file(spec: Path) -> Path:
-    """The spec's neighbour lists (0-based, ascending id order) as JSON, for ``realtime_pattern.py --graph``."""
-    model = compile_model(load_spec(spec))
-    lists = [[int(j) for j in model.slot_index[i][model.slot_valid[i]]] for i in range(model.n)]
-    path = spec.with_suffix(".graph.json")
-    path.write_text(json.dumps(lists))
     return path
 
 

@@ -56,18 +56,15 @@ from pathlib import Path
 from types import FrameType
 from typing import Any
 
+from lockstep import spec_for
+from watch import descendants, role
+
+from formation.outputs import atomic_write_bytes
+from recording.recorder import resident_mb
+from recording.viewer import stop
+from transport.processes import die_with_parent, wait_gone
+
 ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT / "bench"))
-sys.path.insert(0, str(ROOT))
-
-from lockstep import spec_for  # noqa: E402
-from watch import descendants, role  # noqa: E402
-
-from formation.outputs import atomic_write_bytes  # noqa: E402
-from recording.recorder import resident_mb  # noqa: E402
-from recording.viewer import stop  # noqa: E402
-from tests.distributed_support import wait_gone  # noqa: E402
-from transport.processes import die_with_parent  # noqa: E402
 
 DT = 0.01
 #: After the SIGTERM, how long the run gets to stop in order before it is killed (s).

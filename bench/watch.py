@@ -14,21 +14,9 @@ import time
 from pathlib import Path
 from typing import Any
 
+from transport.processes import descendants as descendants  # (re-exported for the other benchmarks)
+
 HZ = os.sysconf("SC_CLK_TCK")
-
-
-def descendants(pid: int) -> list[int]:
-    out, todo = [], [pid]
-    while todo:
-        p = todo.pop()
-        try:
-            kids = [int(x) for t in os.listdir(f"/proc/{p}/task")
-                    for x in Path(f"/proc/{p}/task/{t}/children").read_text().split()]
-        except OSError:
-            continue
-        out += kids
-        todo += kids
-    return out
 
 
 def role(pid: int) -> str | None:

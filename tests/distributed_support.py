@@ -35,7 +35,12 @@ from formation.reference import Trajectory, simulate
 from recording.viewer import stop as stop_process
 from tests.conftest import spec_dict
 from tests.tomlwriter import dumps
+from transport.processes import alive as alive  # (re-exported for the tests: one definition, in the project)
+from transport.processes import children as children
+from transport.processes import descendants as descendants
 from transport.processes import free_port
+from transport.processes import process_state as process_state
+from transport.processes import wait_gone as wait_gone
 
 PORT_RANGE = (17400, 17999)
 
@@ -155,63 +160,11 @@ def summary(out: Path) -> dict[str, Any]:
     return data
 
 
-def children(pid: int) -> list[int]:
-    """Pids of the direct children of ``pid`` (from /proc)."""
-    out = []
-    for entry in Path("/proc").iterdir():
-        if not entry.name.isdigit():
-            continue
-        try:
-            stat = (entry / "stat").read_text()
-        except OSError:
-            continue
-        fields = stat[stat.rfind(")") + 2:].split()
-        if int(fields[1]) == pid:
-            out.append(int(entry.name))
-    return out
-
-
 def cmdline(pid: int) -> list[str]:
     try:
         return (Path("/proc") / str(pid) / "cmdline").read_bytes().decode().split("\0")
     except OSError:
         return []
-
-
-def process_state(pid: int) -> str:
-    """The one-letter state of ``pid`` from /proc (R, S, T, Z, ...), or "gone"."""
-    try:
-        stat = (Path("/proc") / str(pid) / "stat").read_text()
-    except OSError:
-        return "gone"
-    return stat[stat.rfind(")") + 2]
-
-
-def alive(pid: int) -> bool:
-    """Whether ``pid`` exists and is not a zombie."""
-    return process_state(pid) not in ("gone", "Z")
-
-
-def wait_gone(pids: list[int], timeout: float) -> list[int]:
-    """Wait until none of ``pids`` is alive; returns those still alive after ``timeout``."""
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        left = [p for p in pids if alive(p)]
-        if not left:
-            return []
-        time.sleep(0.05)
-    return [p for p in pids if alive(p)]
-
-
-def descendants(pid: int) -> list[int]:
-    """Every process below ``pid`` (children, grandchildren, ...)."""
-    out: list[int] = []
-    todo = [pid]
-    while todo:
-        kids = children(todo.pop())
-        out += kids
-        todo += kids
-    return out
 
 
 def process_name(pid: int) -> str:

@@ -15,6 +15,9 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from transport.processes import alive as alive  # (re-exported)
+from transport.processes import descendants
+
 PORT_RANGE = (27400, 27999)
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -44,33 +47,7 @@ def run_cli(*args: str, timeout: float = 120.0) -> subprocess.CompletedProcess[s
 
 def children_of(pid: int) -> set[int]:
     """All descendants of ``pid`` (from /proc)."""
-    out: set[int] = set()
-    todo = [pid]
-    while todo:
-        p = todo.pop()
-        try:
-            tasks = os.listdir(f"/proc/{p}/task")
-        except FileNotFoundError:
-            continue
-        for t in tasks:
-            try:
-                with open(f"/proc/{p}/task/{t}/children") as f:
-                    kids = {int(x) for x in f.read().split()}
-            except FileNotFoundError:
-                continue
-            new = kids - out
-            out |= new
-            todo.extend(new)
-    return out
-
-
-def alive(pid: int) -> bool:
-    """Whether ``pid`` exists and is not a zombie."""
-    try:
-        with open(f"/proc/{pid}/stat") as f:
-            return f.read().split(")")[-1].split()[0] != "Z"
-    except FileNotFoundError:
-        return False
+    return set(descendants(pid))
 
 
 @dataclass

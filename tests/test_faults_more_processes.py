@@ -25,9 +25,7 @@ import pytest
 from recording.verify import verify_recording
 from tests.distributed_support import (
     TruthWatcher,
-    alive,
     assert_equals_frozen_reference,
-    children,
     find_child,
     kill_quietly,
     new_run_id,
@@ -36,26 +34,15 @@ from tests.distributed_support import (
     summary,
     trajectory,
     wait_checkpoint,
-    wait_gone,
     watched_run,
     write_spec,
 )
+from transport.processes import alive, descendants, wait_gone
 
 pytestmark = pytest.mark.slow
 
 PORTS = (22400, 22999)
 LONG = 20_000  # ticks: the run is always cut short
-
-
-def descendants(pid: int) -> list[int]:
-    """Every process below ``pid`` (children, grandchildren, ...)."""
-    out: list[int] = []
-    todo = [pid]
-    while todo:
-        kids = children(todo.pop())
-        out += kids
-        todo += kids
-    return out
 
 
 def recordings(out: Path) -> list[Path]:

@@ -159,3 +159,28 @@ def test_the_circle_check_sees_a_circle_through_a_relative_import(tmp_path: Path
     assert circles(core_graph(root)) == [["formation.law", "formation.model", "formation.spec"]]
     (root / "formation/spec.py").write_text("")
     assert circles(core_graph(root)) == []
+
+
+def bench_violations(root: Path) -> list[str]:
+    """What keeps a benchmark from running against the installed project like any user's script:
+    an import of the test suite, or a change of ``sys.path``."""
+    bad = []
+    for path in sorted((root / "bench").glob("*.py")):
+        name = path.name
+        for target in imports(root, path):
+            if target.split(".")[0] == "tests":
+                bad.append(f"{name} imports {target}")
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            if isinstance(node, ast.Attribute) and node.attr == "path" and getattr(node.value, "id", "") == "sys":
+                bad.append(f"{name} uses sys.path (line {node.lineno})")
+    return sorted(set(bad))
+
+
+def test_benchmarks_import_the_installed_project_only() -> None:
+    assert bench_violations(ROOT) == []
+
+
+def test_the_bench_check_sees_a_path_insert_and_a_test_import(tmp_path: Path) -> None:
+    root = tree(tmp_path, {"bench/b.py": "import sys\nsys.path.insert(0, '.')\nfrom tests.conftest import ROOT\n"})
+    assert bench_violations(root) == ["b.py imports tests.conftest", "b.py imports tests.conftest.ROOT",
+                                      "b.py uses sys.path (line 2)"]

@@ -23,7 +23,6 @@ import numpy as np
 import pytest
 
 from tests.distributed_support import (
-    children,
     cmdline,
     find_child,
     formation,
@@ -32,12 +31,11 @@ from tests.distributed_support import (
     stop,
     summary,
     trajectory,
-    wait_gone,
     write_spec,
 )
 from tests.security_support import attack
 from transport.keys import KeySpace
-from transport.processes import free_port
+from transport.processes import children, free_port, wait_gone
 
 pytestmark = pytest.mark.slow
 

@@ -247,3 +247,58 @@ class ForkedChildren:
         if not failed:
             return 0
         return failed[0] if failed[0] > 0 else 128 - failed[0]
+
+
+# --------------------------------------------------------------------------- processes, from /proc
+
+
+def children(pid: int) -> list[int]:
+    """Pids of the direct children of ``pid`` (from ``/proc``; Linux)."""
+    out = []
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            stat = (entry / "stat").read_text()
+        except OSError:
+            continue
+        if int(stat[stat.rfind(")") + 2:].split()[1]) == pid:
+            out.append(int(entry.name))
+    return out
+
+
+def descendants(pid: int) -> list[int]:
+    """Every process below ``pid`` (children, grandchildren, ...)."""
+    out: list[int] = []
+    todo = [pid]
+    while todo:
+        kids = children(todo.pop())
+        out += kids
+        todo += kids
+    return out
+
+
+def process_state(pid: int) -> str:
+    """The one-letter state of ``pid`` from ``/proc`` (R, S, T, Z, ...), or "gone"."""
+    try:
+        stat = (Path("/proc") / str(pid) / "stat").read_text()
+    except OSError:
+        return "gone"
+    return stat[stat.rfind(")") + 2]
+
+
+def alive(pid: int) -> bool:
+    """Whether ``pid`` exists and is not a zombie."""
+    return process_state(pid) not in ("gone", "Z")
+
+
+def wait_gone(pids: list[int], timeout: float) -> list[int]:
+    """Wait until none of ``pids`` is alive (polling ``/proc`` every 50 ms, at most ``timeout`` s);
+    the pids still alive after it."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        left = [p for p in pids if alive(p)]
+        if not left:
+            return []
+        time.sleep(0.05)
+    return [p for p in pids if alive(p)]
