@@ -36,3 +36,37 @@ def strip_spec(n: int, ticks: int, dt: float = 0.01, jitter: float = 0.1, seed: 
     lines += ["[[orientation]]", "agents = [1, 2]", f"vector = [{float(v[0])!r}, {float(v[1])!r}]", ""]
     lines += ["[run]", f"dt = {dt}", f"duration = {ticks * dt!r}", f"seed = {seed}", ""]
     return "\n".join(lines)
+
+
+def ring_positions(n: int, side: float = 2.0) -> np.ndarray:
+    """Target positions (n, 2) of the ring: a regular n-gon of edge ``side`` metres."""
+    radius = side / (2.0 * np.sin(np.pi / n))
+    angle = 2.0 * np.pi * np.arange(n) / n
+    out: np.ndarray = radius * np.stack([np.cos(angle), np.sin(angle)], axis=1)
+    return out
+
+
+def ring_spec(n: int, ticks: int, dt: float = 0.01, jitter: float = 0.1, seed: int = 0, side: float = 2.0) -> str:
+    """TOML text of the ring of ``n`` >= 5 agents: agent k joined to k+1 and k+2 (mod n), 2n edges.
+
+    Rigid with full rank 2n - 3 (three redundant edges), but soft: its slowest non-trivial
+    mode bends the whole ring, so the smallest non-zero singular value of the rigidity matrix
+    falls like 1/n^2 (2.4e-4 at 100 agents). The distances are those of the exact n-gon
+    (:func:`ring_positions`); the initial positions are the n-gon perturbed by a seeded Gaussian
+    of ``jitter`` metres. Edge (1, 2) carries the orientation constraint.
+    """
+    rng = np.random.default_rng(seed)
+    target = ring_positions(n, side)
+    start = target + jitter * rng.standard_normal(target.shape)
+    lines = [f'name = "ring-{n}"', "dimension = 2", ""]
+    for i, p in enumerate(start, start=1):
+        lines += ["[[agents]]", f"id = {i}", f"position = [{float(p[0])!r}, {float(p[1])!r}]", ""]
+    for i in range(n):
+        for step in (1, 2):
+            j = (i + step) % n
+            dist = float(np.linalg.norm(target[j] - target[i]))
+            lines += ["[[edges]]", f"agents = [{i + 1}, {j + 1}]", f"distance = {dist!r}", ""]
+    v = target[1] - target[0]
+    lines += ["[[orientation]]", "agents = [1, 2]", f"vector = [{float(v[0])!r}, {float(v[1])!r}]", ""]
+    lines += ["[run]", f"dt = {dt}", f"duration = {ticks * dt!r}", f"seed = {seed}", ""]
+    return "\n".join(lines)

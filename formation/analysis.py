@@ -28,7 +28,7 @@ from numpy.typing import NDArray
 
 from formation.errors import SpecError
 from formation.frames import rotation_angle_deg
-from formation.model import FormationModel, compile_model, realise_target
+from formation.model import SOFT_RATIO, FormationModel, compile_model, realise_target
 from formation.spec import FormationSpec, load_spec
 from formation.theory import Rates
 
@@ -60,6 +60,14 @@ class Analysis:
     rates: Rates
     rate_formula: str = "2 k_s R^T R + k_o L_o x I"  # what F is under the spec's law
     warnings: tuple[str, ...] = field(default=())
+    singular_min: float = float("nan")  # smallest non-zero singular value of R(target), m
+    singular_max: float = float("nan")  # largest, m
+    stalled: bool = False  # realised to target_residual only: a soft formation's descent stalled
+
+    @property
+    def soft(self) -> bool:
+        """Whether the formation is soft (:data:`formation.model.SOFT_RATIO`)."""
+        return bool(self.singular_min < SOFT_RATIO * self.singular_max)
 
     @property
     def oriented(self) -> bool:
@@ -94,6 +102,10 @@ class Analysis:
             "paper_rate": r.paper,
             "dt_max": r.dt_max,
             "null_dimension": r.null_dimension,
+            "smallest_singular_value": self.singular_min,
+            "largest_singular_value": self.singular_max,
+            "soft": self.soft,
+            "realisation_stalled": self.stalled,
             "warnings": list(self.warnings),
         }
 
@@ -141,6 +153,7 @@ def analyse(spec: FormationSpec, seed: int = 0) -> Analysis:
         orientation_rank=t.orientation_rank, orientation_shares_agent=t.orientation_shares_agent,
         minimal_orientation=t.minimal_orientation, reflected=t.reflected, distance_to_target=t.distance_to_target,
         distance_to_reflected=t.distance_to_reflected, rates=r, rate_formula=formula, warnings=tuple(warnings),
+        singular_min=t.singular_min, singular_max=t.singular_max, stalled=t.stalled,
     )
 
 
@@ -199,6 +212,12 @@ def format_report(a: Analysis) -> str:
     if r.paper is not None:
         lines.append(f"                paper's Theorem 3 expression lambda_min+(R^T R + L_o x I) = {r.paper:.6g} 1/s "
                      "(drops the factor 2 of de/dp = 2R)")
+    if a.soft:
+        lines.append(f"soft            slowest mode: smallest non-zero singular value of R(target) "
+                     f"{a.singular_min:.3g} "
+                     f"({a.singular_min / a.singular_max:.2g} of the largest); the shape block of F decays at "
+                     f"2 k_s s_min^2 = {2.0 * spec.control.shape_gain * a.singular_min ** 2:.3g} 1/s"
+                     + (" (the realisation stalled along it: see the warning)" if a.stalled else ""))
     if a.rate_formula:
         bound = "min(2/k_v, 2/lambda_max)" if spec.robot.sampled_plant(spec.run.dt) is not None else "2/lambda_max"
         lines.append(f"sampling        stable for dt < {bound} = {r.dt_max:.4g} s")

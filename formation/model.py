@@ -30,12 +30,14 @@ from formation.frames import (
     rotation_rpy,
 )
 from formation.rigidity import (
+    SingularExtremes,
+    align_orientation,
     degeneracy_tolerance,
     generic_rank,
-    infinitesimal_rank,
     realise,
     reflect,
     rigid_rank,
+    singular_extremes,
 )
 from formation.spec import FormationSpec
 
@@ -49,6 +51,13 @@ BoolArray = NDArray[np.bool_]
 
 #: Relative tolerance (times the largest distance) below which constraints count as met.
 REALISATION_TOL = 1e-9
+#: A formation is *soft* when the smallest non-zero singular value of its rigidity matrix at the
+#: target is below this fraction of the largest (a long strip, a ring of many agents).
+SOFT_RATIO = 1e-2
+#: A soft formation whose realisation stalls within this fraction of the scale (the largest
+#: distance) is realisable: the descent crawls along its slowest mode (reported), it is not
+#: stuck against an inconsistency. A stiff one, or a larger miss, is an error.
+STALL_FRACTION = 1e-2
 
 
 @dataclass(frozen=True)
@@ -290,6 +299,17 @@ class RealisedTarget:
     distance_to_target: float
     distance_to_reflected: float | None
     warnings: tuple[str, ...]
+    #: The smallest non-zero and the largest singular value of ``R(target)`` (m).
+    singular_min: float = float("nan")
+    singular_max: float = float("nan")
+    #: The realisation stalled along the slowest mode of a soft formation, ``residual`` above
+    #: :data:`REALISATION_TOL` (the target is the best configuration found).
+    stalled: bool = False
+
+    @property
+    def soft(self) -> bool:
+        """Whether the formation is soft (:data:`SOFT_RATIO`)."""
+        return bool(self.singular_min < SOFT_RATIO * self.singular_max)
 
 
 def realise_target(model: FormationModel, seed: int = 0) -> RealisedTarget:
@@ -316,17 +336,40 @@ def realise_target(model: FormationModel, seed: int = 0) -> RealisedTarget:
     empty_e = np.zeros((0, 2), dtype=np.int64)
     empty_v = np.zeros((0, d))
     scale = max(float(model.distances.max()), 1.0)
+    rows = max(model.edges.shape[0], n * d)
+
+    trivial = n * d - required
+    few = trivial + 4
+
+    def soft_at(positions: FloatArray) -> tuple[bool, SingularExtremes]:
+        """Whether ``R(positions)`` has full rank (to rounding) and is soft (:data:`SOFT_RATIO`),
+        and its extreme singular values."""
+        ext = singular_extremes(positions, model.edges, few)
+        full = ext.rank(float(np.max(np.abs(positions))), 0.0, rows) >= required
+        nonzero = ext.smallest[max(trivial - (n * d - ext.count), 0):]
+        return bool(full and nonzero.size and nonzero[0] < SOFT_RATIO * ext.largest), ext
+
+    singular: SingularExtremes | None = None
+    stalled = False
     shape_only = realise(model.positions0, model.edges, model.distances, empty_e, empty_v, rng)
     if shape_only.residual > REALISATION_TOL * scale:
-        raise IllPosedError(
-            "edges",
-            f"the distances cannot be realised in {d}-D: best configuration found misses a "
-            f"constraint by {shape_only.residual:.3g} m after {shape_only.attempts} attempts",
-        )
+        soft, singular = soft_at(shape_only.positions)
+        stalled = soft and shape_only.residual <= STALL_FRACTION * scale
+        if not stalled:
+            raise IllPosedError(
+                "edges",
+                f"the distances cannot be realised in {d}-D: best configuration found misses a "
+                f"constraint by {shape_only.residual:.3g} m after {shape_only.attempts} attempts",
+            )
     if model.orient_edges.shape[0]:
-        full = realise(shape_only.positions, model.edges, model.distances, model.orient_edges,
-                       model.orient_vectors, rng)
-        if full.residual > REALISATION_TOL * scale:
+        if stalled:  # a stalled descent would stall again: turn the best shape onto the vectors, descend once
+            start = align_orientation(shape_only.positions, model.orient_edges, model.orient_vectors)
+            full = realise(start, model.edges, model.distances, model.orient_edges, model.orient_vectors, rng,
+                           attempts=1)
+        else:
+            full = realise(shape_only.positions, model.edges, model.distances, model.orient_edges,
+                           model.orient_vectors, rng)
+        if full.residual > max(REALISATION_TOL * scale, 2.0 * shape_only.residual):
             raise IllPosedError(
                 "orientation",
                 f"the orientation vectors are inconsistent with the distances: no {d}-D "
@@ -335,7 +378,14 @@ def realise_target(model: FormationModel, seed: int = 0) -> RealisedTarget:
         target, residual = full.positions, full.residual
     else:
         target, residual = shape_only.positions, shape_only.residual
-    t_rank = infinitesimal_rank(target, model.edges, abs_tol=degeneracy_tolerance(residual, scale))
+    if singular is None or not stalled:
+        singular = singular_extremes(target, model.edges, few)
+    # a stalled soft realisation is not near a degenerate configuration: rounding is the tolerance
+    tol = 0.0 if stalled else degeneracy_tolerance(residual, scale)
+    t_rank = singular.rank(float(np.max(np.abs(target))) if target.size else 1.0, tol, rows)
+    nonzero = singular.smallest[max(trivial - (n * d - singular.count), 0):]
+    s_min = float(nonzero[0]) if nonzero.size else 0.0
+    s_max = singular.largest
     if t_rank < required:
         raise IllPosedError(
             "edges",
@@ -363,5 +413,9 @@ def realise_target(model: FormationModel, seed: int = 0) -> RealisedTarget:
     if not shares and model.orient_edges.shape[0] >= 2:
         warnings.append("orientation edges share no agent (the paper's construction picks adjacent edges; "
                         "non-parallel vectors are what the linearisation needs)")
+    if stalled:
+        warnings.append(f"soft formation: the realisation stalls {residual:.3g} m from meeting every constraint, "
+                        f"crawling along its slowest mode (smallest non-zero singular value of R {s_min:.3g}, "
+                        f"{s_min / s_max:.2g} of the largest); the target is the best configuration found")
     return RealisedTarget(g_rank, required, target, residual, t_rank, agents_o, vec_rank, shares, minimal,
-                          reflected, dist_target, dist_reflected, tuple(warnings))
+                          reflected, dist_target, dist_reflected, tuple(warnings), s_min, s_max, stalled)

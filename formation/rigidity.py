@@ -17,12 +17,21 @@ from numpy.typing import NDArray
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
+BoolArray = NDArray[np.bool_]
 
 #: Up to this many unknowns (n d) the realisation solves its normal equations densely with numpy;
 #: above, sparsely with scipy (imported only then). A dense step on 600 unknowns takes a few
 #: milliseconds, and not importing scipy saves every agent process about 0.2 s of start-up CPU
 #: (the realisation runs in each process that validates a spec: 100 agents, 20 s of CPU).
 DENSE_MAX_UNKNOWNS = 600
+#: Levenberg-Marquardt stops when ``STALL_WINDOW`` accepted steps lowered the cost by less than
+#: a factor ``STALL_RATIO`` (a soft formation's valley, or a local minimum).
+STALL_WINDOW = 20
+STALL_RATIO = 0.99
+#: A first attempt whose residual is within this fraction of the scale is *close*: random
+#: restarts, hopeless beside it, are then limited to :data:`CLOSE_RESTARTS`.
+CLOSE_FRACTION = 1e-2
+CLOSE_RESTARTS = 0
 
 
 def incidence_matrix(edges: IntArray, n: int) -> FloatArray:
@@ -94,15 +103,134 @@ def degeneracy_tolerance(residual: float, scale: float) -> float:
     residual is at rounding level and its ``s_min`` is far above this bound.
     """
     floor = 1e-15 * scale
-    return float(np.sqrt(1e3 * max(residual, floor) * scale))
+    return float(np.sqrt(1e2 * max(residual, floor) * scale))
+
+
+def pebble_game(edges: IntArray, n: int) -> BoolArray:
+    """The (2, 3) pebble game of Jacobs and Hendrickson: which of ``edges`` (m, 2) are kept in a
+    maximal independent set of the 2-D generic rigidity matroid, shape (m,), in the given order.
+
+    Laman's theorem makes it exact: the number kept is the rank of ``R`` at a generic 2-D
+    configuration, with no floating point (the test of a 1000-agent strip takes milliseconds
+    where a dense SVD takes seconds). Each agent holds 2 pebbles; an edge is kept when 4 pebbles
+    can be gathered on its two ends (searching along the directed kept edges), and then covered
+    by one of them.
+    """
+    pebbles = [2] * n
+    out_edges: list[set[int]] = [set() for _ in range(n)]
+    kept = np.zeros(edges.shape[0], dtype=bool)
+
+    def fetch(root: int, other: int) -> bool:
+        """Move one free pebble to ``root`` along a directed path avoiding ``other``."""
+        parent = {root: -1, other: -1}
+        stack = [root]
+        while stack:
+            w = stack.pop()
+            for x in out_edges[w]:
+                if x in parent:
+                    continue
+                parent[x] = w
+                if pebbles[x] > 0:
+                    pebbles[x] -= 1
+                    while x != root:  # reverse the path: each edge is now covered by its head
+                        w = parent[x]
+                        out_edges[w].discard(x)
+                        out_edges[x].add(w)
+                        x = w
+                    pebbles[root] += 1
+                    return True
+                stack.append(x)
+        return False
+
+    for k, (a, b) in enumerate(edges.tolist()):
+        if a == b or b in out_edges[a] or a in out_edges[b]:
+            continue
+        while pebbles[a] + pebbles[b] < 4:
+            if not ((pebbles[a] < 2 and fetch(a, b)) or (pebbles[b] < 2 and fetch(b, a))):
+                break
+        if pebbles[a] + pebbles[b] < 4:
+            continue
+        if pebbles[a] > 0:
+            pebbles[a] -= 1
+            out_edges[a].add(b)
+        else:
+            pebbles[b] -= 1
+            out_edges[b].add(a)
+        kept[k] = True
+    return kept
+
+
+def independent_edges(edges: IntArray, n: int, d: int, rng: np.random.Generator) -> IntArray:
+    """Indices of a maximal set of generically independent edges (a minimally rigid spanning
+    subgraph when the graph is rigid), ascending: the pebble game in 2-D, else the pivoted QR
+    of ``R^T`` at a random configuration."""
+    if d == 2:
+        return np.flatnonzero(pebble_game(edges, n)).astype(np.int64)
+    from scipy.linalg import qr
+
+    R = rigidity_matrix(rng.standard_normal((n, d)), edges)
+    _, r, piv = qr(R.T, mode="economic", pivoting=True)
+    diag = np.abs(np.diagonal(r))
+    rank = int(np.sum(diag > max(R.shape) * np.finfo(float).eps * 1e3 * max(float(diag[0]), 1.0))) if diag.size else 0
+    return np.sort(piv[:rank]).astype(np.int64)
+
+
+@dataclass(frozen=True)
+class SingularExtremes:
+    """The largest singular value ``largest`` of ``R(p)`` and its ``smallest`` few, ascending
+    (m), out of ``count = min(m, d n)``."""
+
+    largest: float
+    smallest: FloatArray
+    count: int
+
+    def rank(self, scale: float, abs_tol: float = 0.0, rows: int = 1) -> int:
+        """:func:`matrix_rank` of ``R`` (a deficiency beyond ``len(smallest)`` is not seen)."""
+        rel_tol = rows * np.finfo(float).eps * 1e3
+        threshold = max(rel_tol * max(self.largest, scale), abs_tol)
+        return self.count - int(np.sum(self.smallest <= threshold)) if self.largest > threshold else 0
+
+
+def singular_extremes(positions: FloatArray, edges: IntArray, few: int) -> SingularExtremes:
+    """The largest and the ``few`` smallest singular values of ``R(positions)`` (m).
+
+    Dense SVD up to :data:`DENSE_MAX_UNKNOWNS` unknowns; above, eigenvalues of the sparse
+    symmetric ``[[0, R], [R^T, 0]]`` (its spectrum is ``+-s_i`` and zeros) by banded bisection
+    (:func:`formation.spectra.selected_eigenvalues`): accurate to rounding times the largest, as
+    an SVD (the eigenvalues of ``R^T R`` resolve only ``sqrt(eps)`` of it, too coarse for a
+    1000-agent ring whose softest mode is ``1e-7`` of the largest).
+    """
+    n, d = positions.shape
+    m = edges.shape[0]
+    count = min(m, n * d)
+    if n * d <= DENSE_MAX_UNKNOWNS or m == 0:
+        s = np.linalg.svd(rigidity_matrix(positions, edges), compute_uv=False)
+        return SingularExtremes(float(s[0]) if s.size else 0.0, np.asarray(s[::-1][:few], dtype=np.float64), count)
+    from scipy.sparse import bmat, csr_matrix
+
+    from formation.spectra import selected_eigenvalues
+
+    z = edge_vectors(positions, edges)
+    rows = np.repeat(np.arange(m), 2 * d)
+    cols = (edges[:, :, None] * d + np.arange(d)).reshape(-1)
+    R = csr_matrix((np.concatenate([-z, z], axis=1).reshape(-1), (rows, cols)), shape=(m, n * d))
+    A = bmat([[None, R], [R.T, None]], format="csr")
+    K = m + n * d
+    first = K - count  # the non-negative half: s_count, ..., s_1
+    small = np.clip(selected_eigenvalues(A, first, first + few - 1), 0.0, None)
+    top = selected_eigenvalues(A, K - 1, K - 1)
+    return SingularExtremes(float(top[-1]), small, count)
 
 
 def generic_rank(edges: IntArray, n: int, d: int, rng: np.random.Generator, trials: int = 3) -> int:
     """Rank of ``R`` at a random configuration (generic rigidity).
 
     A random configuration is generic with probability 1; a deficient rank is confirmed at up
-    to ``trials`` configurations before it is believed (the max is returned).
+    to ``trials`` configurations before it is believed (the max is returned). In 2-D above
+    :data:`DENSE_MAX_UNKNOWNS` unknowns the rank is counted exactly by :func:`pebble_game`.
     """
+    if d == 2 and n * d > DENSE_MAX_UNKNOWNS:
+        return int(np.count_nonzero(pebble_game(edges, n)))
     best = 0
     for _ in range(trials):
         best = max(best, infinitesimal_rank(rng.standard_normal((n, d)), edges))
@@ -208,9 +336,12 @@ def _levenberg_marquardt(
     r = residuals(x)
     cost = float(r @ r)
     mu = 1e-3
+    costs = [cost]
     for _ in range(iterations):
         if np.max(np.abs(r), initial=0.0) <= tol:
             break
+        if len(costs) > STALL_WINDOW and cost > STALL_RATIO * costs[-STALL_WINDOW - 1]:
+            break  # stalled in a valley of soft modes (or at a local minimum): more steps buy nothing
         A, g = equations.normal(jacobian(x), r)
         while True:
             step = equations.solve(A, mu, -g)
@@ -224,9 +355,61 @@ def _levenberg_marquardt(
             mu *= 8.0
             if mu > 1e12:
                 return x
+        costs.append(cost)
         if float(np.max(np.abs(step))) <= 1e-15 * max(1.0, float(np.max(np.abs(x)))):
             break
     return x
+
+
+def lifted_realisation(start: FloatArray, edges: IntArray, distances: FloatArray, rng: np.random.Generator,
+                       iterations: int = 40) -> FloatArray:
+    """Positions (n, d) near a realisation of ``distances``, found through one more dimension.
+
+    A soft formation (a long ring whose triangles are nearly flat) started from perturbed
+    positions has many local minima in ``d`` dimensions: a triangle whose orientation is wrong
+    can only be turned over through a degenerate (collinear) configuration, which every
+    distance resists. In ``d + 1`` dimensions it turns over through the extra axis. So: the
+    distances are met in ``d + 1`` dimensions from ``start`` lifted by a seeded random offset
+    along the new axis, then the new coordinate is pressed to zero (a penalty ``sqrt(mu) x_{d+1}``
+    on it), and the result is projected back. The caller finishes with a descent in ``d``.
+    """
+    n, d = start.shape
+    D = d + 1
+    m = edges.shape[0]
+    scale = max(float(distances.max()), 1.0)
+    rows = np.concatenate([np.repeat(np.arange(m), 2 * D), m + np.arange(n)])
+    cols = np.concatenate([(edges[:, :, None] * D + np.arange(D)).reshape(-1), np.arange(n) * D + d])
+    equations = _NormalEquations(rows, cols, (m + n, n * D))
+    x = np.concatenate([start, 0.1 * scale * rng.standard_normal((n, 1))], axis=1).reshape(-1)
+    for mu, its in ((0.0, iterations // 2), (1e-4, iterations)):
+        weight = float(np.sqrt(mu))
+
+        def residuals(x: FloatArray, weight: float = weight) -> FloatArray:
+            p = x.reshape(n, D)
+            z = edge_vectors(p, edges)
+            return np.concatenate([(np.sum(z * z, axis=1) - distances**2) / (2.0 * distances), weight * p[:, d]])
+
+        def jacobian(x: FloatArray, weight: float = weight) -> Any:
+            z = edge_vectors(x.reshape(n, D), edges) / distances[:, None]
+            return equations.jacobian(np.concatenate([np.concatenate([-z, z], axis=1).reshape(-1),
+                                                      np.full(n, weight)]))
+
+        x = _levenberg_marquardt(residuals, jacobian, equations, x, iterations=its, tol=1e-14 * scale)
+    out: FloatArray = x.reshape(n, D)[:, :d].copy()
+    return out
+
+
+def align_orientation(positions: FloatArray, orient_edges: IntArray, orient_vectors: FloatArray) -> FloatArray:
+    """``positions`` (n, d) rotated about their centroid by the rotation that best turns the
+    orientation edges' vectors onto ``orient_vectors`` (Kabsch, no reflection)."""
+    z = edge_vectors(positions, orient_edges)
+    u, _, vt = np.linalg.svd(z.T @ orient_vectors)
+    sign = np.ones(positions.shape[1])
+    sign[-1] = np.sign(np.linalg.det(u @ vt)) or 1.0
+    rot = (u * sign) @ vt  # maps row vectors: z @ rot ~ v
+    c = positions.mean(axis=0)
+    out: FloatArray = c + (positions - c) @ rot
+    return out
 
 
 def realise(
@@ -239,9 +422,18 @@ def realise(
     Levenberg-Marquardt (:func:`_levenberg_marquardt`, sparse for large formations) on the residuals
     ``(|z_k|^2 - d_k^2) / (2 d_k)`` (~ ``|z_k| - d_k`` near a solution) and ``z_o - v_o`` (only
     edge terms, so ``J^T J`` stays as sparse as the graph; the free translations are handled by
-    the damping and the centroid is then moved to that of ``start``); first from ``start`` (so the
-    realisation found is the one the initial formation is near), then from random starts. Returns the best configuration
-    found; ``residual <= tol * scale`` means the constraints are realisable.
+    the damping and the centroid is then moved to that of ``start``).
+
+    Attempts, in order, until one meets the constraints: (1) from ``start`` (so the realisation
+    found is the one the initial formation is near); (2) when that stalls, from ``start``
+    relaxed through one more dimension (:func:`lifted_realisation`: a soft formation, e.g. a long
+    ring, whose descent stalls with some nearly flat triangles turned over), rotated onto the
+    orientation vectors (up to :data:`DENSE_MAX_UNKNOWNS` unknowns, and ``attempts > 1``); (3) from
+    random starts: ``attempts`` in all, but at most
+    :data:`CLOSE_RESTARTS` when the first attempt came close (within :data:`CLOSE_FRACTION` of
+    the scale) or the formation is large (a random start of hundreds of agents is hopeless).
+    Returns the best configuration found; ``residual <= tol * scale`` means the constraints are
+    realisable.
     """
     n, d = start.shape
     centroid = start.mean(axis=0)
@@ -272,19 +464,37 @@ def realise(
         return equations.jacobian(np.concatenate([vals_e, vals_o]))
 
     best: Realisation | None = None
-    for attempt in range(attempts):
-        if attempt == 0:
-            if np.ptp(start, axis=0).max() < 1e-12:  # all at one point: the gradient vanishes
-                continue
-            x0 = start.reshape(-1).astype(float)
-        else:
-            x0 = (centroid + scale * rng.standard_normal((n, d))).reshape(-1)
-        p = _levenberg_marquardt(residuals, jacobian, equations, x0, tol=1e-14 * scale).reshape(n, d)
+    tried = 0
+
+    def attempt(x0: FloatArray) -> bool:
+        nonlocal best, tried
+        tried += 1
+        p = _levenberg_marquardt(residuals, jacobian, equations, x0.reshape(-1).astype(float),
+                                 tol=1e-14 * scale).reshape(n, d)
         p = p - p.mean(axis=0) + centroid  # translations are free: pin the centroid afterwards
         res = constraint_residual(p, edges, distances, orient_edges, orient_vectors)
         if best is None or res < best.residual:
-            best = Realisation(p, res, attempt + 1)
-        if res <= tol * scale:
+            best = Realisation(p, res, tried)
+        return res <= tol * scale
+
+    spread = bool(np.ptp(start, axis=0).max() >= 1e-12)  # all at one point: the gradient vanishes
+    if spread:
+        if attempt(start):
+            assert best is not None
+            return best
+        if n * d <= DENSE_MAX_UNKNOWNS and attempts > 1:  # (a lifted descent of more agents stalls alike)
+            lifted = lifted_realisation(start, edges, distances, rng)
+            if mo:
+                lifted = align_orientation(lifted, orient_edges, orient_vectors)
+            if attempt(lifted):
+                assert best is not None
+                return best
+    close = best is not None and best.residual <= CLOSE_FRACTION * scale
+    restarts = attempts - tried
+    if close or n * d > DENSE_MAX_UNKNOWNS:
+        restarts = min(restarts, CLOSE_RESTARTS)
+    for _ in range(max(restarts, 0 if best is not None else 1)):
+        if attempt(centroid + scale * rng.standard_normal((n, d))):
             break
     assert best is not None
     return best

@@ -27,6 +27,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from formation.rigidity import incidence_matrix, rigidity_matrix, trivial_motion_count
+from formation.spectra import DENSE_MAX, symmetric_eigenvalues
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -48,8 +49,27 @@ def linearisation(
     target: FloatArray, edges: IntArray, orient_edges: IntArray,
     shape_gain: float = 1.0, orientation_gain: float = 1.0,
 ) -> FloatArray:
-    """``F = 2 k_s R^T R + k_o (L_o kron I_d)`` (dn, dn) at ``target`` (n, d); ``J = -F``."""
+    """``F = 2 k_s R^T R + k_o (L_o kron I_d)`` (dn, dn) at ``target`` (n, d); ``J = -F``.
+
+    Above :data:`formation.spectra.DENSE_MAX` unknowns ``R^T R`` is formed sparsely (the dense
+    product of a 1000-agent formation takes a quarter of a second).
+    """
     n, d = target.shape
+    if n * d > DENSE_MAX and edges.shape[0]:
+        from scipy.sparse import csr_matrix, kron
+        from scipy.sparse import eye as sparse_eye
+
+        m = edges.shape[0]
+        z = target[edges[:, 1]] - target[edges[:, 0]]
+        Rs = csr_matrix((np.concatenate([-z, z], axis=1).reshape(-1),
+                         (np.repeat(np.arange(m), 2 * d), (edges[:, :, None] * d + np.arange(d)).reshape(-1))),
+                        shape=(m, n * d))
+        sparse = 2.0 * shape_gain * (Rs.T @ Rs)
+        if orient_edges.shape[0]:
+            sparse = sparse + orientation_gain * kron(csr_matrix(orientation_laplacian(orient_edges, n)),
+                                                      sparse_eye(d))
+        dense: FloatArray = np.asarray(sparse.toarray(), dtype=np.float64)
+        return dense
     R = rigidity_matrix(target, edges)
     out: FloatArray = 2.0 * shape_gain * (R.T @ R)
     out += orientation_gain * np.kron(orientation_laplacian(orient_edges, n), np.eye(d))
@@ -110,7 +130,7 @@ class Rates:
 
 def rates(F: FloatArray, trivial: int, dt: float, paper: FloatArray | None = None) -> Rates:
     """Rates from ``F`` with ``trivial`` expected zero eigenvalues (d or d(d+1)/2)."""
-    lam: FloatArray = np.linalg.eigvalsh(F).astype(np.float64)
+    lam = symmetric_eigenvalues(F)  # banded for a large, long formation
     scale = max(float(np.abs(lam).max()), 1.0)
     null_dim = int(np.sum(np.abs(lam) <= 1e-9 * scale))
     nontrivial = lam[trivial:]
