@@ -62,7 +62,15 @@ def nearest_target(model: FormationModel, target: FloatArray, positions: FloatAr
 
 
 def target_errors(model: FormationModel, target: FloatArray, trajectory: FloatArray) -> FloatArray:
-    """``|p(t) - p*(t)|`` (m) for each sample, p* the nearest target point, shape (T,)."""
+    """``|p(t) - p*(t)|`` (m) for each sample, p* the nearest target point, shape (T,).
+
+    With orientation control (the nearest point is the target moved to the sample's centroid)
+    all samples at once; without, one Procrustes alignment per sample.
+    """
+    if model.orient_edges.shape[0] and trajectory.ndim == 3:
+        diff = trajectory - trajectory.mean(axis=1, keepdims=True) - (target - target.mean(axis=0))
+        out: FloatArray = np.sqrt(np.sum(diff * diff, axis=(1, 2)))
+        return out
     return np.array([np.linalg.norm(p - nearest_target(model, target, p)) for p in trajectory])
 
 

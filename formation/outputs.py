@@ -148,6 +148,8 @@ def _relative_law_file(spec_text: bytes) -> Path | None:
     spec's directory (no ``..``, not absolute)."""
     import tomllib
 
+    if b".py" not in spec_text:  # no law file named (a 1000-agent spec parses in 0.2 s: skip it)
+        return None
     try:
         law = tomllib.loads(spec_text.decode("utf-8")).get("control", {}).get("law")
     except (UnicodeDecodeError, tomllib.TOMLDecodeError, AttributeError):
