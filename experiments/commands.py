@@ -53,8 +53,11 @@ def register(sub: Any) -> None:
     p.add_argument("--seeds", type=int, default=1, metavar="N", help="runs per point, seeds S..S+N-1 (default 1)")
     p.add_argument("--duration", type=float, metavar="SECONDS",
                    help="override run.duration of every run (default: the spec's)")
-    p.add_argument("--backend", choices=("reference", "zenoh"), default="reference",
-                   help="reference simulator (default) or the distributed Zenoh emulation, in each worker")
+    p.add_argument("--backend", choices=("batched", "reference", "zenoh"), default="batched",
+                   help="batched: the reference simulator with the runs that share a graph, tick count, law and "
+                        "robot model stacked on one batch axis, in chunks (default; one Dask task per chunk; the "
+                        "same results.csv as reference, byte for byte); reference: one run at a time; zenoh: the "
+                        "distributed Zenoh emulation, in each worker")
     p.add_argument("--jobs", type=int, metavar="N",
                    help="local worker processes (default: the CPU count for reference, 1 for zenoh); 1 runs "
                         "everything in this process; not with --scheduler")
@@ -127,7 +130,7 @@ def cmd_sweep(args: argparse.Namespace, make_engine: Callable[..., Engine] | Non
                       misalign_pattern=args.misalign_pattern, gain=args.gain, dt=args.dt, law=args.law,
                       dynamics=args.dynamics)
     address = scheduler_address(args)
-    jobs = args.jobs if args.jobs is not None else ((os.cpu_count() or 1) if args.backend == "reference" else 1)
+    jobs = args.jobs if args.jobs is not None else ((os.cpu_count() or 1) if args.backend != "zenoh" else 1)
     if args.port_base is not None and args.port_base + jobs - 1 > 65535:
         raise UsageError(f"--port-base: ports {args.port_base}..{args.port_base + jobs - 1} exceed 65535")
     seeds = tuple(range(spec.run.seed, spec.run.seed + args.seeds))

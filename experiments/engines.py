@@ -363,7 +363,7 @@ class LocalEngine(Engine):
         if not tasks:
             return
         workers = min(self.jobs, len(tasks))
-        small = sum(t.spec.run.ticks for t in tasks) <= POOL_MAX_TICKS_PER_WORKER * workers
+        small = sum(t.total_ticks for t in tasks) <= POOL_MAX_TICKS_PER_WORKER * workers
         if getattr(job, "short_runs", False) and small:
             self.chosen = PoolEngine(self.jobs)
         else:

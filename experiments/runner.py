@@ -1,5 +1,9 @@
 """Running one sweep run on a backend and turning it into a ``results.csv`` row.
 
+- ``batched`` (the default): the reference simulator with many runs on one batch axis
+  (:func:`formation.batch.simulate_models`), one job per :class:`RunChunk` of runs that share a
+  graph, tick count, law and robot model; the same numbers as ``reference``, so the same rows
+  (their ``backend`` cell is ``reference``: :func:`key_backend`).
 - ``reference``: :func:`formation.reference.simulate` on :func:`formation.model.compile_model`
   in the process that runs the job (every tick kept; a run that blows up is stopped early).
 - ``zenoh``: ``python -m formation run RUN/spec.toml --out RUN/out --no-record --quiet`` as a
@@ -30,7 +34,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from experiments.blas import single_threaded_blas
-from experiments.measure import DIVERGED, Measured, blown_up, measure
+from experiments.measure import BLOWUP_FACTOR, DIVERGED, Measured, blown_up, measure, size_of
 from experiments.predict import Predicted
 from experiments.results import RunKey, format_cell
 from experiments.spec_toml import dump_spec
@@ -43,7 +47,13 @@ from transport.processes import die_with_parent
 
 FloatArray = NDArray[np.float64]
 
-BACKENDS = ("reference", "zenoh")
+BACKENDS = ("batched", "reference", "zenoh")
+
+
+def key_backend(backend: str) -> str:
+    """The ``backend`` cell of a run: ``batched`` is the reference simulator, many runs at once,
+    with the same numbers, so its rows are ``reference`` rows (byte for byte the same file)."""
+    return "reference" if backend == "batched" else backend
 #: The reference checks for blow-up every this many ticks.
 GUARD_EVERY = 10
 
@@ -57,6 +67,28 @@ class RunTask:
     spec: FormationSpec
     target: FloatArray
     predicted: Predicted
+
+    @property
+    def total_ticks(self) -> int:
+        """Ticks of simulation this work holds."""
+        return self.spec.run.ticks
+
+
+@dataclass(frozen=True)
+class RunChunk:
+    """Runs of the ``batched`` backend that share a batch (:func:`formation.batch.batch_key`):
+    one job, one Dask task."""
+
+    tasks: tuple[RunTask, ...]
+
+    @property
+    def key(self) -> RunKey:
+        """The first run's key (to name the chunk in messages)."""
+        return self.tasks[0].key
+
+    @property
+    def total_ticks(self) -> int:
+        return sum(t.spec.run.ticks for t in self.tasks)
 
 
 @dataclass(frozen=True)
@@ -120,6 +152,54 @@ def run_reference(task: RunTask) -> RunOutcome:
     return RunOutcome(task.key, row_cells(measured, task.predicted), time.perf_counter() - start, current_worker())
 
 
+@dataclass(frozen=True)
+class ChunkOutcome:
+    """The outcomes of a :class:`RunChunk`; ``note`` says why it ran run by run (None: batched)."""
+
+    outcomes: tuple[RunOutcome, ...]
+    note: str | None = None
+
+
+def run_chunk(chunk: RunChunk) -> ChunkOutcome:
+    """The runs of ``chunk`` stacked in one :func:`formation.batch.simulate_models` (the same
+    numbers as :func:`run_reference` on each), measured one by one; run by run when they
+    cannot batch (the reason is the outcome's note)."""
+    from formation.batch import NotBatchableError, simulate_models
+
+    start = time.perf_counter()
+    tasks = chunk.tasks
+    models = [compile_model(t.spec) for t in tasks]
+    limits = np.array([BLOWUP_FACTOR * size_of(m) for m in models])
+
+    def guard(_tick: int, p: FloatArray) -> NDArray[np.bool_]:
+        """The reference's blow-up test (:func:`blown_up`) of every run (B, n, d), exactly, on
+        the runs a cheap vectorised test with a margin of 2 selects."""
+        spread = np.max(np.abs(p - p.mean(axis=1, keepdims=True)), axis=(1, 2))
+        out = np.zeros(len(models), dtype=bool)
+        for b in np.flatnonzero(~np.isfinite(spread) | (spread > 0.5 * limits)):
+            out[b] = blown_up(models[b], np.ascontiguousarray(p[b]))
+        return out
+
+    with np.errstate(all="ignore"):
+        try:
+            traj = simulate_models(models, stride=1, guard=guard, guard_every=GUARD_EVERY)
+        except NotBatchableError as err:
+            return ChunkOutcome(tuple(run_reference(t) for t in tasks), str(err))
+    per_run = (time.perf_counter() - start) / len(tasks)
+    outcomes = []
+    worker = current_worker()
+    for b, (task, model) in enumerate(zip(tasks, models, strict=True)):
+        t0 = time.perf_counter()
+        if traj.aborted[b]:
+            measured = measure_task(task, model, np.zeros(0), np.zeros(0), True)
+        else:
+            t, p = traj.run(b)
+            measured = measure_task(task, model, t, p, False)
+        outcomes.append(RunOutcome(task.key, row_cells(measured, task.predicted),
+                                   per_run + time.perf_counter() - t0, worker))
+    return ChunkOutcome(tuple(outcomes))
+
+
 _BLAS_LIMITED = [False]
 
 
@@ -141,6 +221,17 @@ class ReferenceJob:
     def __call__(self, task: RunTask, stop: str | None = None) -> RunOutcome:
         _limit_blas_once()
         return run_reference(task)
+
+
+@dataclass(frozen=True)
+class BatchedJob:
+    """The job of the ``batched`` backend: :func:`run_chunk` on a :class:`RunChunk`."""
+
+    short_runs: ClassVar[bool] = True
+
+    def __call__(self, chunk: RunChunk, stop: str | None = None) -> ChunkOutcome:
+        _limit_blas_once()
+        return run_chunk(chunk)
 
 
 # --------------------------------------------------------------------------- zenoh backend

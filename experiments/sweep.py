@@ -31,7 +31,16 @@ from experiments.engines import Engine, Job, RunFailure
 from experiments.grid import Axes, Point, apply_point
 from experiments.predict import Predicted, predict
 from experiments.results import Key, ResultStore, RunKey
-from experiments.runner import ReferenceJob, RunOutcome, RunTask, ZenohJob
+from experiments.runner import (
+    BatchedJob,
+    ChunkOutcome,
+    ReferenceJob,
+    RunChunk,
+    RunOutcome,
+    RunTask,
+    ZenohJob,
+    key_backend,
+)
 from formation.errors import RunError
 from formation.spec import FormationSpec
 
@@ -83,7 +92,7 @@ def build_tasks(config: SweepConfig, done: set[Key]) -> tuple[list[RunTask], int
     pending: list[tuple[RunKey, Point]] = []
     for point in points:
         for seed in config.seeds:
-            key = RunKey(config.backend, point, duration, seed)
+            key = RunKey(key_backend(config.backend), point, duration, seed)
             if key.as_tuple() not in done:
                 pending.append((key, point))
     predictions: dict[Point, Predicted] = {}
@@ -109,8 +118,33 @@ def _sigterm_as_interrupt() -> Iterator[None]:
         signal.signal(signal.SIGTERM, previous)
 
 
+#: Bytes of trajectory a chunk of the batched backend keeps (every tick of every run, as the
+#: reference does): with the random numbers drawn ahead, a chunk stays within ~0.2 GB per worker.
+CHUNK_BYTES = 128 * 2**20
+
+
+def make_chunks(tasks: list[RunTask], workers: int) -> list[RunChunk]:
+    """The runs of the batched backend in chunks: runs that may share a batch
+    (:func:`formation.batch.batch_key`) in the order given, split so that a chunk's trajectory
+    fits :data:`CHUNK_BYTES` and a group gives every worker a chunk."""
+    from formation.batch import batch_key
+
+    groups: dict[tuple[object, ...], list[RunTask]] = {}
+    for task in tasks:
+        groups.setdefault(batch_key(task.spec), []).append(task)
+    chunks = []
+    for group in groups.values():
+        spec = group[0].spec
+        per_run = (spec.run.ticks + 1) * len(spec.agents) * spec.dimension * 8
+        size = max(1, min(CHUNK_BYTES // per_run, -(-len(group) // max(workers, 1))))
+        chunks += [RunChunk(tuple(group[i: i + size])) for i in range(0, len(group), size)]
+    return chunks
+
+
 def job_of(config: SweepConfig) -> Job:
-    """The backend's job (what one run is) with the sweep's settings."""
+    """The backend's job (what one run, or one chunk of runs, is) with the sweep's settings."""
+    if config.backend == "batched":
+        return BatchedJob()  # type: ignore[return-value]
     if config.backend == "reference":
         return ReferenceJob()
     return ZenohJob(work_dir=(config.out / ZENOH_RUNS).resolve(), port_base=config.port_base,
@@ -130,10 +164,19 @@ def run_sweep(config: SweepConfig, engine: Engine, advance: Callable[[int, int],
         if advance is not None:
             advance(skipped, total)
 
-        def record(item: RunOutcome | RunFailure) -> None:
+        notes: set[str] = set()
+
+        def record(item: RunOutcome | ChunkOutcome | RunFailure) -> None:
             nonlocal finished
             if isinstance(item, RunFailure):
                 failures.append(item.message)
+                return
+            if isinstance(item, ChunkOutcome):
+                if item.note is not None and item.note not in notes and not config.quiet:
+                    notes.add(item.note)
+                    print(f"formation sweep: runs that cannot batch ({item.note}) run one by one", file=sys.stderr)
+                for outcome in item.outcomes:
+                    record(outcome)
                 return
             store.add(item.key, item.cells, item.wall_time_s, item.worker)
             workers.add(item.worker)
@@ -142,7 +185,10 @@ def run_sweep(config: SweepConfig, engine: Engine, advance: Callable[[int, int],
                 advance(finished, total)
 
         try:
-            for item in engine.outcomes(tasks, job_of(config)):
+            work: list[RunTask] | list[RunChunk] = tasks
+            if config.backend == "batched":
+                work = make_chunks(tasks, config.jobs)
+            for item in engine.outcomes(work, job_of(config)):  # type: ignore[arg-type]
                 record(item)
         except KeyboardInterrupt:
             for outcome in engine.drain():  # runs that finished meanwhile are kept

@@ -104,6 +104,11 @@ class Plugin:
     parameters: ClassVar[tuple[Parameter, ...]] = ()
     #: One line for listings.
     summary: ClassVar[str] = ""
+    #: Whether many runs may share one batched evaluation (:mod:`formation.batch`: the agents of
+    #: every run stacked on the agent axis). True when row ``i`` of the batched evaluation depends
+    #: only on row ``i`` of its inputs, as the contract of laws and robot models requires; a
+    #: plug-in that breaks it sets False and its runs are simulated one by one.
+    batchable: ClassVar[bool] = True
 
     def __init__(self, values: Mapping[str, Any] | None = None, *, path: str = "", name: str = "") -> None:
         self.name = name or type(self).__name__

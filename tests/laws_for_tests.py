@@ -100,3 +100,9 @@ class BadDefault(Displacement):
     """Broken: a parameter whose default is not valid for its kind."""
 
     parameters: ClassVar[tuple[Parameter, ...]] = (Parameter("shape_gain", -1.0, "positive", "1/s", "k"),)
+
+
+class UnbatchedDisplacement(Displacement):
+    """The displacement law declaring that its runs may not share a batch (a sweep runs them one by one)."""
+
+    batchable: ClassVar[bool] = False
