@@ -88,7 +88,10 @@ class RunChunk:
 
     @property
     def total_ticks(self) -> int:
-        return sum(t.spec.run.ticks for t in self.tasks)
+        """The chunk's cost in ticks of one reference run (what the local engine is chosen by):
+        a batched tick costs about 0.75 of one plus 1/60 per run, and measuring a run about 40."""
+        ticks = self.tasks[0].spec.run.ticks
+        return int(ticks * (0.75 + len(self.tasks) / 60.0)) + 40 * len(self.tasks)
 
 
 @dataclass(frozen=True)

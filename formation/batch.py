@@ -169,6 +169,7 @@ def simulate_models(
     sigmas = [mdl.spec.noise.position_sigma for mdl in models]
     losses = [mdl.spec.loss.probability for mdl in models]
     active = [b for b in range(B) if sigmas[b] > 0.0 or losses[b] > 0.0]
+    lossy = any(q > 0.0 for q in losses)
     streams = {b: [SensorStreams(models[b].spec.run.seed, int(agent_id), int(k), d, sigmas[b], losses[b])
                    for agent_id, k in zip(models[b].ids, models[b].degrees, strict=True)] for b in active}
     block = draw_block(len(active) * n, K, d, T) if active else 1
@@ -218,11 +219,16 @@ def simulate_models(
                         row_i = r * n + i
                         noise_block[row_i, : stream.k, :, : noise.shape[0]] = noise.transpose(1, 2, 0)
                         lost_block[row_i, : stream.k, : lost.shape[0]] = lost.T
+                if lossy:  # the block's lost readings, counted at once (none at tick 0: all delivered)
+                    first_tick, ticks_drawn = (1 if k == 0 else 0), min(block, T - k)
+                    lost_total += np.sum(lost_block[..., first_tick:ticks_drawn] & valid[..., None], axis=(1, 2))
             noise = noise_block[..., b]
-            delivered = ~lost_block[..., b] if k > 0 else everyone
-            lost_total += np.sum(~delivered & valid, axis=1)
-            held = hold_readings(held, fresh, delivered)
-            x_held = hold_readings(x_held, x_fresh, delivered) if exchanged else x_held
+            if lossy:
+                delivered = ~lost_block[..., b] if k > 0 else everyone
+                held = hold_readings(held, fresh, delivered)
+                x_held = hold_readings(x_held, x_fresh, delivered) if exchanged else x_held
+            else:  # every reading delivered: holding changes nothing
+                held, x_held = fresh, x_fresh
         else:
             noise, held, x_held = noise_block[..., 0], fresh, x_fresh
         z = np.where(valid[..., None], measure(frames, p, held, noise), 0.0)

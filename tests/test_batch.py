@@ -55,7 +55,12 @@ def test_a_stream_drawn_at_once_equals_the_stream_drawn_tick_by_tick(ticks: int)
     assert np.array_equal(a.random((ticks, k)), np.stack([b.random(k) for _ in range(ticks)]))
 
 
-def test_every_law_and_robot_model_batched_equal_the_reference_bit_for_bit() -> None:
+@pytest.mark.parametrize("draw_bytes", [1, 64 * 2**20])  # blocks of 256 ticks; the whole run at once
+def test_every_law_and_robot_model_batched_equal_the_reference_bit_for_bit(draw_bytes: int,
+                                                                           monkeypatch: pytest.MonkeyPatch) -> None:
+    import formation.batch
+
+    monkeypatch.setattr(formation.batch, "DRAW_BYTES", draw_bytes)
     spec = load_spec(RECTANGLE)
     groups: dict[tuple[object, ...], list[object]] = {}
     for law in ("sun2017", "displacement", "bearing", "orientation-alignment"):
@@ -65,7 +70,7 @@ def test_every_law_and_robot_model_batched_equal_the_reference_bit_for_bit() -> 
                                                       (0.01, 0, 0.3, 0.0, 1.5), (0.0, 6, 0.0, 2.0, 1.0)):
                     point = Point(noise, delay, loss, deg, "alternating" if deg else "none", gain, 0.01, law,
                                   dynamics)
-                    run = apply_point(spec, point, seed, 1.0)
+                    run = apply_point(spec, point, seed, 3.0)  # 300 ticks: two blocks of 256
                     groups.setdefault(batch_key(run), []).append(run)
     assert len(groups) == 24  # 4 laws x 3 models x 2 gains: what cannot share a batch
     for runs in groups.values():
