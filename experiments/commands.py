@@ -18,7 +18,7 @@ _EPILOG = (
     "error). The grid is their cartesian product, run for seeds S..S+N-1 (S = the spec's run.seed). "
     "Re-running a command skips the runs already in DIR/results.csv, whichever machine or cluster ran them; "
     "several commands may add to one DIR (same spec), and the report covers every row. Without a scheduler the "
-    "runs go to a local Dask cluster of --jobs worker processes, or a process pool for a small reference sweep "
+    "runs go to a local Dask cluster of --jobs worker processes, or a process pool for a small sweep "
     "(--jobs 1: this process). See docs/sweeps.md."
 )
 
@@ -59,11 +59,12 @@ def register(sub: Any) -> None:
                         "same results.csv as reference, byte for byte); reference: one run at a time; zenoh: the "
                         "distributed Zenoh emulation, in each worker")
     p.add_argument("--jobs", type=int, metavar="N",
-                   help="local worker processes (default: the CPU count for reference, 1 for zenoh); 1 runs "
-                        "everything in this process; not with --scheduler")
+                   help="local worker processes (default: the CPU count for batched and reference, 1 for zenoh); "
+                        "1 runs everything in this process; not with --scheduler")
     p.add_argument("--scheduler", metavar="ADDRESS",
                    help="run on the Dask cluster whose scheduler is at ADDRESS (e.g. tcp://10.0.0.1:8786; default: "
-                        "$DASK_SCHEDULER_ADDRESS, else this machine), one task per run")
+                        "$DASK_SCHEDULER_ADDRESS, else this machine), one task per chunk of batched runs (per run for "
+                        "--backend reference or zenoh)")
     p.add_argument("--port-base", type=int, metavar="PORT",
                    help="zenoh, local: the run of worker k uses router port PORT+k (default: each run picks a free "
                         "port)")

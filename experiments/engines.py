@@ -8,8 +8,8 @@ order. The sweep records what it yields (one code path for the results whatever 
 
 - :class:`InlineEngine` (``--jobs 1`` and no scheduler): the runs one after the other in this
   process.
-- :class:`DaskEngine`: one Dask task per run (point, seed), on a ``LocalCluster`` of ``--jobs``
-  single-threaded worker processes started for the sweep, or on the running cluster whose
+- :class:`DaskEngine`: one Dask task per job (a run, or a chunk of batched runs), on a
+  ``LocalCluster`` of ``--jobs`` single-threaded worker processes started for the sweep, or on the running cluster whose
   scheduler is at ``--scheduler`` / ``DASK_SCHEDULER_ADDRESS``. Task keys carry a token of the
   sweep, so two sweeps on one cluster never share a result.
 - :class:`PoolEngine`: a ``ProcessPoolExecutor`` (spawn) of ``--jobs`` processes, the sweep's

@@ -83,3 +83,23 @@ def _law_only(spec: FormationSpec, model: FormationModel, target: FloatArray) ->
     r = spec.robot.rates(lin.F, lin.trivial, spec.run.dt)
     rho = float(np.exp(-r.discrete * spec.run.dt)) if np.isfinite(r.discrete) else 0.0
     return Predicted(r.discrete, rho, rho < 1.0, None, None, None)
+
+
+def noise_band(spec: FormationSpec, target: FloatArray, samples: int, z: float = 1.6449) -> tuple[float, float] | None:
+    """The predicted 5-95 % band (m) of a run's measured RMS distance error at the point ``spec``
+    (its noise, delay, dt, gains), from :func:`formation.stability.noise_spread` over ``samples``
+    steady-state ticks (Gaussian approximation of the mean square, ``z`` = its 95 % quantile);
+    None where there is no prediction (another law, no noise, an unstable loop)."""
+    from formation.stability import noise_spread
+
+    sigma = spec.noise.position_sigma
+    if spec.control.law != DEFAULT_LAW or sigma == 0.0:
+        return None
+    model = compile_model(spec)
+    loop = model_loop(model, target)
+    gain, rel = noise_spread(loop, spec.run.dt, spec.delay.steps, samples, spec.robot.sampled_plant(spec.run.dt))
+    if not (math.isfinite(gain) and math.isfinite(rel)):
+        return None
+    mean_sq = (sigma * gain) ** 2
+    return float(np.sqrt(max(mean_sq * (1.0 - z * rel), 0.0))), float(np.sqrt(mean_sq * (1.0 + z * rel)))
+

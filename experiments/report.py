@@ -4,7 +4,8 @@ Sections (each only when the rows allow it; other axes are held at their *baseli
 value nearest the spec's own, no compass error, the smallest noise):
 
 1. **Noise**: RMS distance error against the noise std-dev, one curve per delay (mean over seeds,
-   band = min..max over seeds), the slope fitted through the origin at small noise
+   band = min..max over seeds; with 20 or more seeds per point the median, the 5-95 % band and the
+   theory's predicted 5-95 % band), the slope fitted through the origin at small noise
    (``sigma <= 0.02 x`` the shortest edge) and the linear-response slope of the theory.
 2. **Delay and stability**: the convergence/divergence map over delay x gain (or delay x dt) with
    the predicted boundary (``rho = 1`` of the delayed loop), the measured boundary per delay
@@ -255,7 +256,26 @@ def _save(fig: Any, path: Path) -> None:
 # --------------------------------------------------------------------------- sections
 
 
-def noise_section(rows: list[Row], spec: FormationSpec, b: Baseline, out: Path) -> list[str]:
+#: With at least this many seeds at every point the noise figure draws 5-95 % percentile bands
+#: around the median (and the theory's predicted band); below, min..max around the mean.
+PERCENTILE_MIN_SEEDS = 20
+
+
+def _noise_band(spec: FormationSpec, analysis: Analysis, r: Row) -> tuple[float, float] | None:
+    """The theory's 5-95 % band of the measured RMS at ``r``'s point (:func:`experiments.predict.noise_band`)."""
+    from experiments.predict import noise_band
+
+    point = Point(r.noise, r.delay, r.loss, 0.0, NO_PATTERN, r.gain, r.dt, r.law, r.dynamics)
+    run = apply_point(spec, point, r.seed, r.duration)
+    samples = int(TAIL * run.run.ticks) + 1  # the steady-state window of experiments.measure
+    try:
+        return noise_band(run, analysis.target, samples)
+    except (ArithmeticError, ValueError, np.linalg.LinAlgError):
+        return None
+
+
+def noise_section(rows: list[Row], spec: FormationSpec, b: Baseline, out: Path,
+                  analysis: Analysis | None = None) -> list[str]:
     lines = ["## 1. Noise", ""]
     sl = dominant_duration([r for r in rows if r.loss == b.loss and r.misalign_deg == 0.0 and r.gain == b.gain
                             and r.dt == b.dt])
@@ -265,19 +285,28 @@ def noise_section(rows: list[Row], spec: FormationSpec, b: Baseline, out: Path) 
     d_min = min(e.distance for e in spec.edges)
     small = SMALL_NOISE * d_min
     fit_levels = [s for s in noises if 0 < s <= small] or [min(s for s in noises if s > 0)]
+    counts = [len(g) for rs in by(sl, "delay").values() for g in by(rs, "noise").values()]
+    percentiles = min(counts) >= PERCENTILE_MIN_SEEDS
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(7, 4.5))
     colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
     results = []
+    spread_rows: list[tuple[str, ...]] = []
     for k, (delay, rs) in enumerate(by(sl, "delay").items()):
         groups = by(rs, "noise")
         xs = np.array(list(groups))
         ys = [[r.rms for r in g if math.isfinite(r.rms)] for g in groups.values()]
+        if percentiles:
+            centre = np.array([float(np.median(y)) if y else math.nan for y in ys])
+            lo = np.array([float(np.percentile(y, 5)) if y else math.nan for y in ys])
+            hi = np.array([float(np.percentile(y, 95)) if y else math.nan for y in ys])
+        else:
+            centre = np.array([statistics.fmean(y) if y else math.nan for y in ys])
+            lo = np.array([min(y) if y else math.nan for y in ys])
+            hi = np.array([max(y) if y else math.nan for y in ys])
         mean = np.array([statistics.fmean(y) if y else math.nan for y in ys])
-        lo = np.array([min(y) if y else math.nan for y in ys])
-        hi = np.array([max(y) if y else math.nan for y in ys])
         colour = colours[k % len(colours)]
-        ax.plot(xs, mean, "o-", color=colour, label=f"delay {delay} ticks ({delay * b.dt:g} s)")
+        ax.plot(xs, centre, "o-", color=colour, label=f"delay {delay} ticks ({delay * b.dt:g} s)")
         ax.fill_between(xs, lo, hi, color=colour, alpha=0.2)
         fit = np.array([s in fit_levels for s in xs]) & np.isfinite(mean)
         slope = float(np.sum(xs[fit] * mean[fit]) / np.sum(xs[fit] ** 2)) if fit.any() else math.nan
@@ -286,12 +315,25 @@ def noise_section(rows: list[Row], spec: FormationSpec, b: Baseline, out: Path) 
         if math.isfinite(p_slope):
             grid = np.linspace(0.0, float(xs.max()), 50)
             ax.plot(grid, p_slope * grid, "--", color=colour, lw=1)
+        if percentiles and analysis is not None:
+            bands = [(_noise_band(spec, analysis, g[0]) if s > 0 else None) for s, g in groups.items()]
+            band_x = [s for s, bd in zip(xs, bands, strict=True) if bd is not None]
+            if band_x:
+                ax.plot(band_x, [bd[0] for bd in bands if bd is not None], ":", color=colour, lw=1)
+                ax.plot(band_x, [bd[1] for bd in bands if bd is not None], ":", color=colour, lw=1)
+            for (s, g), y, bd in zip(groups.items(), ys, bands, strict=True):
+                if s > 0 and y:
+                    spread_rows.append((str(delay), f"{s:g}", str(len(g)), fmt(float(np.median(y))),
+                                        f"{fmt(float(np.percentile(y, 5)))} .. {fmt(float(np.percentile(y, 95)))}",
+                                        fmt(g[0].p_rms), "-" if bd is None else f"{fmt(bd[0])} .. {fmt(bd[1])}"))
         ratios = " ".join(f"{y / s:.3g}" for s, y in zip(xs, mean, strict=True) if s > 0 and math.isfinite(y))
-        results.append((delay, slope, p_slope, ratios, len(rs) // max(1, len(groups))))
+        per_point = sorted({len(g) for g in groups.values()})
+        results.append((delay, slope, p_slope, ratios, "/".join(str(c) for c in per_point)))
+    band = ("band: 5-95 % of the seeds around the median; dotted: the theory's 5-95 %" if percentiles
+            else "band: min..max over seeds")
     ax.set_xlabel("noise std-dev sigma (m)")
     ax.set_ylabel("steady-state RMS distance error (m)")
-    ax.set_title(f"{spec.name}: distance error vs noise\n(band: min..max over seeds; dashed: linear theory)",
-                 fontsize=10)
+    ax.set_title(f"{spec.name}: distance error vs noise\n({band}; dashed: linear theory)", fontsize=10)
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3)
     _save(fig, out / "noise.png")
@@ -303,11 +345,23 @@ def noise_section(rows: list[Row], spec: FormationSpec, b: Baseline, out: Path) 
         "is the stationary response of the linearised delayed loop to white measurement noise "
         "(`formation.stability.noise_gain`); it ignores loss and the O(sigma^2) bias of the squared-distance error.",
         "",
+        (f"Every point holds at least {PERCENTILE_MIN_SEEDS} runs, so the band is the 5-95 % range of the seeds "
+         "around their median, and the theory gives its own 5-95 % range of a run's measured RMS: the stationary "
+         "distance errors are Gaussian with lag covariances from the same loop, so the mean square over the "
+         "window has a known variance (`formation.stability.noise_spread`, Gaussian approximation)."
+         if percentiles else
+         f"The band is min..max over the seeds (with {PERCENTILE_MIN_SEEDS} or more seeds per point it becomes "
+         "the 5-95 % range around the median, beside the theory's predicted range)."),
+        "",
     ]
     lines += table(
-        ["delay (ticks)", "seeds", "fitted slope (m/m)", "predicted slope", "fitted / predicted",
+        ["delay (ticks)", "runs per point", "fitted slope (m/m)", "predicted slope", "fitted / predicted",
          "error / sigma at each level"],
-        [(str(d), str(n), fmt(s), fmt(p), fmt(s / p if p else math.nan), r) for d, s, p, r, n in results])
+        [(str(d), n, fmt(s), fmt(p), fmt(s / p if p else math.nan), r) for d, s, p, r, n in results])
+    if spread_rows:
+        lines += ["", "Spread over the seeds against the theory's (RMS distance error, m):", ""]
+        lines += table(["delay (ticks)", "sigma (m)", "runs", "median", "5 .. 95 %", "predicted",
+                        "predicted 5 .. 95 %"], spread_rows)
     return lines
 
 
@@ -813,7 +867,7 @@ def write_report(directory: Path, spec: FormationSpec, analysis: Analysis, invoc
         "",
     ]
     if rows:
-        lines += noise_section(rows, spec, b, directory)
+        lines += noise_section(rows, spec, b, directory, analysis)
         if spec.robot.sampled_plant(spec.run.dt) is None:
             lines += delay_section(rows, spec, analysis, b, directory)
         else:

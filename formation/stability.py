@@ -275,20 +275,17 @@ def critical_scale(loop: DelayedLoop, dt: float, delay: int, rel_tol: float = 1e
     return 0.5 * (lo + hi)
 
 
-def noise_gain(loop: DelayedLoop, dt: float, delay: int, plant: Plant = None) -> float:
-    """Stationary RMS distance error (m) per unit noise std-dev ``sigma`` (m), linear response.
-
-    ``sqrt(trace(D P D^T) / m)`` with ``P`` the stationary covariance of ``x(k)`` driven by
-    ``dt sum_j M_ij w_ij`` (trivial motions, a random walk of the centroid, do not enter ``D``);
-    under a ``plant`` the noise enters its input ``u`` (``Gamma sum_j M_ij w_ij``). ``inf`` if the
-    loop is not stable.
-    """
+def _stationary(loop: DelayedLoop, dt: float, delay: int,
+                plant: Plant = None) -> tuple[FloatArray, FloatArray, FloatArray] | None:
+    """The noise-driven loop on the quotient of the trivial motions: its transition ``C22``, the
+    stationary covariance ``P`` of its state per unit ``sigma^2`` and the map of the state to the
+    distance errors (see :func:`noise_gain`); None if the loop is not stable."""
     N = loop.size
     C = companion(loop, dt, delay, plant)
     _, qc = _quotient_basis(loop, delay, plant)
     C22 = qc.T @ C @ qc
     if np.max(np.abs(np.linalg.eigvals(C22))) >= 1.0:
-        return math.inf
+        return None
     q_in = np.zeros(C.shape)
     if plant is None:
         q_in[:N, :N] = dt**2 * loop.noise_input
@@ -297,8 +294,56 @@ def noise_gain(loop: DelayedLoop, dt: float, delay: int, plant: Plant = None) ->
         q_in[:G.shape[0], :G.shape[0]] = G @ loop.noise_input @ G.T
     P = solve_discrete_lyapunov(C22, qc.T @ q_in @ qc)
     out_map = loop.distance_map @ qc[:N]  # distance errors of the current positions x(k)
+    return C22, np.asarray(P, dtype=np.float64), out_map
+
+
+def noise_gain(loop: DelayedLoop, dt: float, delay: int, plant: Plant = None) -> float:
+    """Stationary RMS distance error (m) per unit noise std-dev ``sigma`` (m), linear response.
+
+    ``sqrt(trace(D P D^T) / m)`` with ``P`` the stationary covariance of ``x(k)`` driven by
+    ``dt sum_j M_ij w_ij`` (trivial motions, a random walk of the centroid, do not enter ``D``);
+    under a ``plant`` the noise enters its input ``u`` (``Gamma sum_j M_ij w_ij``). ``inf`` if the
+    loop is not stable.
+    """
+    found = _stationary(loop, dt, delay, plant)
+    if found is None:
+        return math.inf
+    _, P, out_map = found
     m = loop.distance_map.shape[0]
     return float(np.sqrt(max(float(np.trace(out_map @ P @ out_map.T)), 0.0) / m))
+
+
+def noise_spread(loop: DelayedLoop, dt: float, delay: int, samples: int, plant: Plant = None) -> tuple[float, float]:
+    """The spread over seeds of a run's measured RMS distance error, linear response.
+
+    A run measures ``Q = (1 / (W m)) sum_k |y(k)|^2`` over ``W = samples`` consecutive ticks of
+    the stationary distance errors ``y = D x`` (m edges). ``y`` is Gaussian with lag covariances
+    ``S_j = D C^j P D^T``, so ``E Q = trace(S_0) / m`` and ``Var Q = 2 / (W m)^2 sum_{k,l}
+    trace(S_{k-l} S_{k-l}^T)``. Returns ``(sqrt(E Q) / sigma, std(Q) / E Q)``: the RMS per unit
+    noise (:func:`noise_gain`) and the relative spread of the mean square (independent of
+    ``sigma``); ``(inf, nan)`` if the loop is not stable.
+    """
+    found = _stationary(loop, dt, delay, plant)
+    if found is None:
+        return math.inf, math.nan
+    C22, P, D = found
+    m = loop.distance_map.shape[0]
+    S0 = D @ P @ D.T
+    mean_sq = float(np.trace(S0)) / m
+    if mean_sq <= 0.0:
+        return 0.0, math.nan
+    total = samples * float(np.sum(S0 * S0))
+    M = P
+    first = float(np.sum(S0 * S0))
+    for j in range(1, samples):
+        M = C22 @ M
+        Sj = D @ M @ D.T
+        term = float(np.sum(Sj * Sj))
+        total += 2.0 * (samples - j) * term
+        if term < 1e-16 * first:  # the correlations have died out
+            break
+    var_q = 2.0 * total / (samples * m) ** 2
+    return float(np.sqrt(mean_sq)), float(np.sqrt(var_q) / mean_sq)
 
 
 # --------------------------------------------------------------------------- compass error

@@ -146,3 +146,23 @@ def test_simulate_batch_gives_stacked_trajectories_and_metrics() -> None:
         assert out.p[b].tobytes() == ref.p.tobytes()
     noisy = np.array([r["noise"] > 0 for r in out.runs])
     assert np.all(out.metrics["rms_distance_error"][noisy] > out.metrics["rms_distance_error"][~noisy])
+
+
+def test_many_seeds_give_percentile_bands_beside_the_theorys_spread(tmp_path: Path) -> None:
+    out = tmp_path / "bands"
+    done = subprocess.run([sys.executable, "-m", "formation", "sweep", str(RECTANGLE), "--out", str(out), "--quiet",
+                           "--noise", "0,0.02", "--seeds", "20", "--duration", "20"], capture_output=True, text=True,
+                          timeout=600, cwd=ROOT, stdin=subprocess.DEVNULL)
+    assert done.returncode == 0, done.stderr
+    report = (out / "report.md").read_text()
+    assert "band: 5-95 % of the seeds" in report or "5-95 % range of the seeds around their median" in report
+    rows = [ln.split("|")[1:-1] for ln in report.splitlines() if ln.startswith("| 0 | 0.02 | 20 |")]
+    assert len(rows) == 1, report
+    median = float(rows[0][3])
+    lo, hi = (float(x) for x in rows[0][4].split(".."))
+    p_lo, p_hi = (float(x) for x in rows[0][6].split(".."))
+    # the theory's 5-95 % range of a run's RMS (linear response, Gaussian errors) holds the seeds'
+    # median, and the seeds' range overlaps it (20 seeds: their percentiles are themselves noisy)
+    assert p_lo < median < p_hi
+    assert lo < p_hi
+    assert p_lo < hi

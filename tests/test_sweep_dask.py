@@ -99,6 +99,24 @@ def test_a_cluster_on_loopback_gives_the_local_bytes_and_resumes_a_local_sweep(
 
 @pytest.mark.slow
 @pytest.mark.timeout(240)
+def test_batched_chunks_on_a_cluster_give_the_bytes_of_runs_one_by_one(
+        cluster: tuple[str, DaskProcesses], tmp_path: Path) -> None:
+    """``--backend batched`` on real ``dask scheduler`` / ``dask worker`` processes: one task per
+    chunk of runs; ``results.csv`` is byte for byte that of ``--backend reference`` run by run."""
+    address, procs = cluster
+    by_run = sweep(*GRID, "--backend", "reference", "--jobs", "1", "--no-report", "--out", str(tmp_path / "r"))
+    assert by_run.returncode == 0, by_run.stderr
+    done = sweep(*GRID, "--backend", "batched", "--scheduler", address, "--no-report", "--out", str(tmp_path / "b"))
+    assert done.returncode == 0, done.stderr + procs.tail()
+    assert "16 runs (0 already done, 16 run now)" in done.stdout
+    assert (tmp_path / "b" / "results.csv").read_bytes() == (tmp_path / "r" / "results.csv").read_bytes()
+    ran = workers_of(tmp_path / "b")
+    assert set(ran) <= {"w1", "w2"}, ran
+    assert sum(ran.values()) == 16
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(240)
 def test_a_worker_killed_in_the_middle_of_a_zenoh_run_changes_nothing(
         cluster: tuple[str, DaskProcesses], tmp_path: Path) -> None:
     """The killed worker's run goes to another worker; its ``formation run`` dies with it."""
