@@ -28,7 +28,7 @@ from numpy.typing import NDArray
 from formation.dynamics import BoundDynamics
 from formation.law import Tables
 from formation.model import FormationModel
-from formation.sensing import DRAW_BLOCK, SensorStreams, hold_readings, measure
+from formation.sensing import DRAW_BLOCK, SensorStreams, gather_readings, hold_readings, measure
 from formation.spec import FormationSpec
 
 FloatArray = NDArray[np.float64]
@@ -108,15 +108,6 @@ def F(a: NDArray[Any]) -> NDArray[Any]:
     return np.asfortranarray(a)
 
 
-def _gather(values: FloatArray, index: IntArray, rows: IntArray | None = None) -> FloatArray:
-    """``values[index]`` ((N, w) -> (N, K, w)), or ``values[rows, index]`` ((H, N, w)), as an
-    exact copy in Fortran order, one component at a time."""
-    out = np.empty(index.shape + (values.shape[-1],), order="F")
-    for a in range(values.shape[-1]):
-        out[..., a] = values[index, a] if rows is None else values[rows, index, a]
-    return out
-
-
 def simulate_models(
     models: Sequence[FormationModel], ticks: int | None = None, stride: int = 1, *,
     guard: Callable[[int, FloatArray], BoolArray] | None = None, guard_every: int = 10,
@@ -181,7 +172,7 @@ def simulate_models(
     p = F(np.concatenate([mdl.positions0 for mdl in models]))
     history = np.empty((H,) + p.shape)
     history[0] = p
-    held = _gather(p, idx)
+    held = gather_readings(p, idx)
     exchange = F(np.concatenate([b.initial for b in laws]))  # (B n, L)
     exchanged = laws[0].exchange_width > 0
     x_history = np.empty((H,) + exchange.shape)
@@ -202,11 +193,11 @@ def simulate_models(
     for k in range(T):
         if H > 1:
             source = np.repeat(np.maximum(k - taus, 0) % H, n)[idx]  # (B n, K) the ring row each slot reads
-            fresh = _gather(history, idx, source)
+            fresh = gather_readings(history, idx, source)
         else:
-            fresh = _gather(p, idx)
+            fresh = gather_readings(p, idx)
         if exchanged:
-            gathered = _gather(x_history, idx, source) if H > 1 else _gather(exchange, idx)
+            gathered = gather_readings(x_history, idx, source) if H > 1 else gather_readings(exchange, idx)
             x_fresh = np.where(valid[..., None], gathered, 0.0)
         else:
             x_fresh = x_held

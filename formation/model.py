@@ -30,6 +30,7 @@ from formation.frames import (
     rotation_rpy,
 )
 from formation.rigidity import (
+    DENSE_MAX_UNKNOWNS,
     SingularExtremes,
     align_orientation,
     degeneracy_tolerance,
@@ -362,10 +363,12 @@ def realise_target(model: FormationModel, seed: int = 0) -> RealisedTarget:
                 f"constraint by {shape_only.residual:.3g} m after {shape_only.attempts} attempts",
             )
     if model.orient_edges.shape[0]:
-        if stalled:  # a stalled descent would stall again: turn the best shape onto the vectors, descend once
+        if stalled or n * d > DENSE_MAX_UNKNOWNS:
+            # turn the realised shape onto the vectors first: a descent would otherwise rotate hundreds
+            # of agents step by step (a stalled one would stall again: it descends once)
             start = align_orientation(shape_only.positions, model.orient_edges, model.orient_vectors)
             full = realise(start, model.edges, model.distances, model.orient_edges, model.orient_vectors, rng,
-                           attempts=1)
+                           attempts=1 if stalled else 40)
         else:
             full = realise(shape_only.positions, model.edges, model.distances, model.orient_edges,
                            model.orient_vectors, rng)

@@ -26,13 +26,14 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from numpy.typing import NDArray
 
+from formation.law import Tables
 from formation.model import FormationModel
-from formation.sensing import DRAW_BLOCK, SensorStreams, hold_readings, measure
+from formation.sensing import DRAW_BLOCK, SensorStreams, gather_readings, hold_readings, measure
 
 FloatArray = NDArray[np.float64]
 
@@ -76,8 +77,8 @@ class _Randoms:
             for agent_id, k in zip(model.ids, model.degrees, strict=True)
         ]
         n, K, d = model.slot_index.shape + (model.d,)
-        self.noise = np.zeros((BLOCK, n, K, d))
-        self.lost = np.zeros((BLOCK, n, K), dtype=bool)
+        self.noise = np.zeros((n, K, d, BLOCK), order="F")  # tick last: noise[..., b] is contiguous
+        self.lost = np.zeros((n, K, BLOCK), dtype=bool, order="F")
 
     @property
     def active(self) -> bool:
@@ -86,8 +87,8 @@ class _Randoms:
     def refill(self) -> None:
         for i, s in enumerate(self.streams):
             noise, lost = s.draw(BLOCK)
-            self.noise[:, i, : s.k] = noise
-            self.lost[:, i, : s.k] = lost
+            self.noise[i, : s.k] = noise.transpose(1, 2, 0)
+            self.lost[i, : s.k] = lost.T
 
 
 def _fault_ticks(model: FormationModel, T: int, frozen_from: Mapping[int, int] | None,
@@ -147,39 +148,44 @@ def simulate(
     T = spec.run.ticks if ticks is None else ticks
     tau = spec.delay.steps
     dt = spec.run.dt
-    frames, idx, valid = model.frames, model.slot_index, model.slot_valid
-    law = model.law
-    robot = model.robot
-    s = robot.initial.copy()  # (n, S) the state beyond position
+    # per-agent arrays in Fortran order (formation.sensing.gather_readings): the same numbers, faster
+    F = np.asfortranarray
+    idx, valid = model.slot_index, F(model.slot_valid)
+    law = replace(model.law, tables=Tables({k: F(v) for k, v in model.law.tables.slots.items()},
+                                           {k: F(v) for k, v in model.law.tables.agents.items()}), valid=valid)
+    robot = replace(model.robot, frames0=F(model.robot.frames0), initial=F(model.robot.initial))
+    frames = robot.frames0  # R_i(0): the model's frames
+    turns = robot.turns
+    s = robot.initial.copy(order="K")  # (n, S) the state beyond position
     randoms = _Randoms(model)
     frozen_tick, silent_tick = _fault_ticks(model, T, frozen_from, silent_from)
 
-    p = model.positions0.copy()
+    p = F(model.positions0.copy())
     history = np.empty((tau + 1,) + p.shape)  # ring buffer of the last tau+1 states
     history[0] = p
-    held = p[idx]
+    held = gather_readings(p, idx)
     exchange = law.initial  # (n, L): x_i(k); L = 0 for a law without exchanged state
     exchanged = law.exchange_width > 0
     x_history = np.empty((tau + 1,) + exchange.shape)
     x_history[0] = exchange
-    x_held = np.zeros(idx.shape + (law.exchange_width,))  # the neighbours' x_j as held, zero in padded slots
+    x_held = np.zeros(idx.shape + (law.exchange_width,), order="F")  # the neighbours' x_j as held, 0 in padding
     lost_total = np.zeros(model.n, dtype=np.int64)
     samples = [p.copy()]
     states = [s.copy()]
     times = [0.0]
-    no_noise = np.zeros(idx.shape + (model.d,))
+    no_noise = np.zeros(idx.shape + (model.d,), order="F")
     start = clock()
     for k in range(T):
         source = max(k - tau, 0) % (tau + 1)
-        fresh = history[source][idx] if tau else p[idx]
-        x_fresh = np.where(valid[..., None], x_history[source][idx], 0.0) if exchanged else x_held
+        fresh = gather_readings(history[source] if tau else p, idx)
+        x_fresh = np.where(valid[..., None], gather_readings(x_history[source], idx), 0.0) if exchanged else x_held
         if randoms.active or silent_tick is not None:
             if randoms.active:
                 b = k % BLOCK
                 if b == 0:
                     randoms.refill()
-                noise = randoms.noise[b]
-                delivered = ~randoms.lost[b] if k > 0 else np.ones(idx.shape, dtype=bool)
+                noise = randoms.noise[..., b]
+                delivered = ~randoms.lost[..., b] if k > 0 else np.ones(idx.shape, dtype=bool)
             else:
                 noise, delivered = no_noise, np.ones(idx.shape, dtype=bool)
             if silent_tick is not None:
@@ -192,7 +198,7 @@ def simulate(
         z = np.where(valid[..., None], measure(frames, p, held, noise), 0.0)
         u, exchange = law.command(z, exchange, x_held)  # the control law: the only call
         p, s = robot.step(p, s, u, frames, None if frozen_tick is None else k >= frozen_tick)
-        if robot.turns:
+        if turns:
             frames = robot.frames(s)
         if tau:
             history[(k + 1) % (tau + 1)] = p

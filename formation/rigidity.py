@@ -26,8 +26,8 @@ BoolArray = NDArray[np.bool_]
 DENSE_MAX_UNKNOWNS = 600
 #: Levenberg-Marquardt stops when ``STALL_WINDOW`` accepted steps lowered the cost by less than
 #: a factor ``STALL_RATIO`` (a soft formation's valley, or a local minimum).
-STALL_WINDOW = 20
-STALL_RATIO = 0.99
+STALL_WINDOW = 10
+STALL_RATIO = 0.95
 #: A first attempt whose residual is within this fraction of the scale is *close*: random
 #: restarts, hopeless beside it, are then limited to :data:`CLOSE_RESTARTS`.
 CLOSE_FRACTION = 1e-2

@@ -53,6 +53,17 @@ class SensorStreams:
         return noise, lost
 
 
+def gather_readings(values: FloatArray, index: NDArray[np.int64], rows: NDArray[np.int64] | None = None) -> FloatArray:
+    """``values[index]`` ((N, w) -> (N, K, w)), or ``values[rows, index]`` ((H, N, w) -> (N, K, w)):
+    an exact copy in Fortran (component-major) order, one component at a time. The simulators keep
+    their per-agent arrays in that order: the laws' slot and coordinate slices are then contiguous,
+    and the same operations on the same numbers run 3-5 times faster on a long agent axis."""
+    out = np.empty(index.shape + (values.shape[-1],), order="F")
+    for a in range(values.shape[-1]):
+        out[..., a] = values[index, a] if rows is None else values[rows, index, a]
+    return out
+
+
 def hold_readings(held: FloatArray, fresh: FloatArray, delivered: BoolArray) -> FloatArray:
     """Hold-last-value: ``fresh`` (..., k, d) where ``delivered`` (..., k), else ``held``."""
     out: FloatArray = np.where(delivered[..., None], fresh, held)
