@@ -103,7 +103,7 @@ def _stack_tables(tables: Sequence[Tables], n: int) -> Tables:
     return Tables(slots, agents)
 
 
-def F(a: NDArray[Any]) -> NDArray[Any]:
+def fortran(a: NDArray[Any]) -> NDArray[Any]:
     """``a`` in Fortran (component-major) order (a copy only if needed)."""
     return np.asfortranarray(a)
 
@@ -146,13 +146,14 @@ def simulate_models(
     # that the laws' slot and coordinate slices are contiguous: the same operations on the same
     # numbers (so the same bits), 3-5x faster on a long agent axis.
     tables = _stack_tables([b.tables for b in laws], n)
-    tables = Tables({k: F(v) for k, v in tables.slots.items()}, {k: F(v) for k, v in tables.agents.items()})
+    tables = Tables({k: fortran(v) for k, v in tables.slots.items()},
+                    {k: fortran(v) for k, v in tables.agents.items()})
     offsets = (np.arange(B, dtype=np.int64) * n)[:, None, None]
     idx = (first.slot_index[None] + offsets).reshape(B * n, K)
-    valid = F(np.tile(first.slot_valid, (B, 1)))
-    robot = BoundDynamics(robots[0].dynamics, F(np.concatenate([r.frames0 for r in robots])),
-                          np.concatenate([r.turning for r in robots]), F(np.concatenate([r.initial for r in robots])),
-                          robots[0].dt, robots[0].max_speed)
+    valid = fortran(np.tile(first.slot_valid, (B, 1)))
+    robot = BoundDynamics(robots[0].dynamics, fortran(np.concatenate([r.frames0 for r in robots])),
+                          np.concatenate([r.turning for r in robots]),
+                          fortran(np.concatenate([r.initial for r in robots])), robots[0].dt, robots[0].max_speed)
     frames = robot.frames0
     s = robot.initial.copy(order="K")
     taus = np.array([mdl.spec.delay.steps for mdl in models], dtype=np.int64)
@@ -169,11 +170,11 @@ def simulate_models(
     everyone = np.ones((B * n, K), dtype=bool, order="F")
     turns = robot.turns
 
-    p = F(np.concatenate([mdl.positions0 for mdl in models]))
+    p = fortran(np.concatenate([mdl.positions0 for mdl in models]))
     history = np.empty((H,) + p.shape)
     history[0] = p
     held = gather_readings(p, idx)
-    exchange = F(np.concatenate([b.initial for b in laws]))  # (B n, L)
+    exchange = fortran(np.concatenate([b.initial for b in laws]))  # (B n, L)
     exchanged = laws[0].exchange_width > 0
     x_history = np.empty((H,) + exchange.shape)
     x_history[0] = exchange

@@ -149,18 +149,18 @@ def simulate(
     tau = spec.delay.steps
     dt = spec.run.dt
     # per-agent arrays in Fortran order (formation.sensing.gather_readings): the same numbers, faster
-    F = np.asfortranarray
-    idx, valid = model.slot_index, F(model.slot_valid)
-    law = replace(model.law, tables=Tables({k: F(v) for k, v in model.law.tables.slots.items()},
-                                           {k: F(v) for k, v in model.law.tables.agents.items()}), valid=valid)
-    robot = replace(model.robot, frames0=F(model.robot.frames0), initial=F(model.robot.initial))
+    fortran = np.asfortranarray
+    idx, valid = model.slot_index, fortran(model.slot_valid)
+    law = replace(model.law, tables=Tables({k: fortran(v) for k, v in model.law.tables.slots.items()},
+                                           {k: fortran(v) for k, v in model.law.tables.agents.items()}), valid=valid)
+    robot = replace(model.robot, frames0=fortran(model.robot.frames0), initial=fortran(model.robot.initial))
     frames = robot.frames0  # R_i(0): the model's frames
     turns = robot.turns
     s = robot.initial.copy(order="K")  # (n, S) the state beyond position
     randoms = _Randoms(model)
     frozen_tick, silent_tick = _fault_ticks(model, T, frozen_from, silent_from)
 
-    p = F(model.positions0.copy())
+    p = fortran(model.positions0.copy())
     history = np.empty((tau + 1,) + p.shape)  # ring buffer of the last tau+1 states
     history[0] = p
     held = gather_readings(p, idx)

@@ -125,27 +125,30 @@ def test_same_command_gives_the_same_results_file_and_resumes(tmp_path: Path) ->
 
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGKILL])
-@pytest.mark.parametrize(("seeds", "duration", "engine"), [
-    ("10", "30", "pool"),  # 120 runs of 3000 ticks: a small sweep, the local process pool
-    ("40", "60", "local"),  # 480 runs of 6000 ticks (interrupted long before): the local Dask cluster
+@pytest.mark.parametrize(("seeds", "duration", "engine", "backend"), [
+    ("10", "30", "pool", "reference"),  # 120 runs of 3000 ticks, one by one: a small sweep, the local process pool
+    ("40", "60", "local", "reference"),  # 480 runs of 6000 ticks (interrupted long before): the local Dask cluster
+    ("400", "60", "local", "batched"),  # 4800 runs in chunks of ~350 (interrupted after the first): the cluster
 ])
 def test_ctrl_c_keeps_finished_runs_and_leaves_no_process(tmp_path: Path, seeds: str, duration: str,
-                                                          engine: str, sig: signal.Signals) -> None:
+                                                          engine: str, backend: str, sig: signal.Signals) -> None:
     """Ctrl-C: exit 130, the finished runs kept, sorted. Killed outright: the workers go with it."""
     out = tmp_path / "s"
     proc = subprocess.Popen(
         [sys.executable, "-m", "formation", "sweep", RECTANGLE, "--noise", "0,0.01,0.02,0.05", "--delay", "0,2,5",
-         "--seeds", seeds, "--duration", duration, "--jobs", "2", "--out", str(out), "--no-report"],
+         "--seeds", seeds, "--duration", duration, "--jobs", "2", "--out", str(out), "--no-report",
+         "--backend", backend],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV, cwd=ROOT, start_new_session=True)
     try:
         results = out / "results.csv"
-        deadline = time.monotonic() + 60
+        # generous: a run (or a batched chunk of ~350 runs) takes seconds, even on a loaded machine
+        deadline = time.monotonic() + 120
         while time.monotonic() < deadline:
             if results.exists() and results.read_text().count("\n") >= 4:
                 break
             time.sleep(0.1)
         else:
-            pytest.fail("no run finished within 60 s")
+            pytest.fail("no run finished within 120 s")
         workers = children(proc.pid)
         assert workers  # the pool or the cluster's workers (and a resource tracker) are running
         proc.send_signal(sig)
