@@ -25,6 +25,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import resource
 import subprocess
 import sys
 import tempfile
@@ -82,8 +83,19 @@ def tree_rss(root: int) -> int:
     return total
 
 
+def children_cpu() -> float:
+    """CPU seconds (user + system) of the waited-for children of this process and theirs."""
+    use = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return use.ru_utime + use.ru_stime
+
+
+LAST_CPU = [0.0]
+
+
 def timed(cmd: list[str], sample_memory: bool = False) -> tuple[float, int, str]:
-    """Wall time (s) of ``cmd``, its peak summed RSS (bytes; 0 unless sampled) and its stdout."""
+    """Wall time (s) of ``cmd``, its peak summed RSS (bytes; 0 unless sampled) and its stdout;
+    its CPU seconds (with every process it waited for) in ``LAST_CPU[0]``."""
+    cpu0 = children_cpu()
     start = time.perf_counter()
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             env={**os.environ, "OPENBLAS_NUM_THREADS": "1"})
@@ -99,6 +111,7 @@ def timed(cmd: list[str], sample_memory: bool = False) -> tuple[float, int, str]
         sampler.start()
     out, err = proc.communicate()
     elapsed = time.perf_counter() - start
+    LAST_CPU[0] = children_cpu() - cpu0
     stop.set()
     if proc.returncode != 0:
         raise SystemExit(f"{' '.join(cmd)} exited {proc.returncode}: {err.strip()[-400:]}")
@@ -130,7 +143,7 @@ def sweep_200(rounds: int, work: Path, skip_pool: bool) -> dict[str, Any]:
 
 
 def sweep_10k(rounds: int, work: Path) -> dict[str, Any]:
-    times, peaks = [], []
+    times, peaks, cpus = [], [], []
     for r in range(rounds):
         out = work / f"s10k-{r}"
         cmd = [sys.executable, "-m", "formation", "sweep", RECT, "--seeds", "10000", "--no-report", "--quiet",
@@ -139,8 +152,10 @@ def sweep_10k(rounds: int, work: Path) -> dict[str, Any]:
         rows = len((out / "results.csv").read_text().splitlines()) - 1
         times.append(elapsed)
         peaks.append(peak / 2**30)
-        print(f"10 000-run sweep: {elapsed:.1f} s, peak RSS {peak / 2**30:.2f} GiB ({rows} rows)", flush=True)
-    return {"runs": 10000, "ticks_per_run": 6000, "times_s": times, "peak_rss_gib": peaks}
+        cpus.append(LAST_CPU[0])
+        print(f"10 000-run sweep: {elapsed:.1f} s, {LAST_CPU[0]:.1f} CPU s, peak RSS {peak / 2**30:.2f} GiB "
+              f"({rows} rows)", flush=True)
+    return {"runs": 10000, "ticks_per_run": 6000, "times_s": times, "peak_rss_gib": peaks, "cpu_s": cpus}
 
 
 def analysis_time(path: Path) -> float:
@@ -184,6 +199,8 @@ def core_1000(rounds: int, work: Path) -> dict[str, Any]:
 def markdown(doc: dict[str, Any]) -> str:
     r = doc["results"]
     lines = ["## Batched sweeps and 1000 agents (`bench/batched_sweep.py`)", ""]
+    if r.get("note"):
+        lines += [f"*{r['note']}*", ""]
     s = r.get("sweep_200")
     if s:
         t = s["times_s"]
@@ -193,14 +210,17 @@ def markdown(doc: dict[str, Any]) -> str:
                   f"| reference on the local pool | {record.spread(t['pool'])} |", ""]
         if t["batched"] and t["pool"]:
             ratio = min(t["pool"]) / min(t["batched"])
-            lines.append(f"Speed-up (best of each): {ratio:.1f}x; results.csv byte-identical: "
+            paired = [p / b for p, b in zip(t["pool"], t["batched"], strict=False)]
+            lines.append(f"Speed-up: best of each {ratio:.1f}x; per round (the two runs of a round back to back) "
+                         f"{record.spread(paired, '{:.1f}')}x; results.csv byte-identical: "
                          f"{'yes' if s['identical_results'] else 'NO'}.")
             lines.append("")
     b = r.get("sweep_10k")
     if b:
+        cpu = f", CPU time (all processes) {record.spread(b['cpu_s'])} s" if b.get("cpu_s") else ""
         lines += [f"10 000 runs of the rectangle (60 s each), batched, 2 workers: wall time "
-                  f"{record.spread(b['times_s'])} s, peak summed RSS {record.spread(b['peak_rss_gib'], '{:.2f}')} GiB.",
-                  ""]
+                  f"{record.spread(b['times_s'])} s{cpu}, peak summed RSS "
+                  f"{record.spread(b['peak_rss_gib'], '{:.2f}')} GiB.", ""]
     c = r.get("core_1000")
     if c:
         t = c["times_s"]
@@ -231,9 +251,13 @@ def main() -> int:
     parser.add_argument("--big-rounds", type=int, default=1, help="rounds of the 10 000-run sweep (default 1)")
     parser.add_argument("--skip-pool", action="store_true", help="part 1 without the (slow) pool runs")
     parser.add_argument("--only", choices=("sweep", "big", "core"), help="run one part only")
+    parser.add_argument("--note", help="a line printed above the figures (e.g. that the machine was shared)")
     parser.add_argument("--json", type=Path, default=record.RESULTS / "batched_sweep.json",
                         help="where to write the figures (default bench/results/batched_sweep.json)")
     args = parser.parse_args()
+    for flag, value in (("--rounds", args.rounds), ("--big-rounds", args.big_rounds)):
+        if value < 1:
+            parser.error(f"{flag}: expected an integer >= 1, got {value}")
     results: dict[str, Any] = {}
     with tempfile.TemporaryDirectory(prefix="bench-batched-") as tmp:
         work = Path(tmp)
@@ -243,6 +267,11 @@ def main() -> int:
             results["sweep_200"] = sweep_200(args.rounds, work, args.skip_pool)
         if args.only in (None, "big"):
             results["sweep_10k"] = sweep_10k(args.big_rounds, work)
+    if args.note:
+        results["note"] = args.note
+    if args.only is not None and args.json.exists():  # one part again: keep the others
+        kept = json.loads(args.json.read_text()).get("results", {})
+        results = {**kept, **results}
     path = record.write(args.json, "batched_sweep", results)
     print(markdown(json.loads(path.read_text())))
     ok = results.get("sweep_200", {}).get("identical_results", True)

@@ -22,6 +22,7 @@ CASES = [
     ("realtime.py", ["--hogs", "0,-2"], "--hogs: expected comma-separated integers >= 0, got '0,-2'"),
     ("realtime.py", ["--agents", ""], "--agents: expected comma-separated integers >= 3, got ''"),
     ("tick_work.py", ["--agents", "2"], "--agents"),
+    ("batched_sweep.py", ["--rounds", "0"], "--rounds: expected an integer >= 1, got 0"),
 ]
 
 
