@@ -68,8 +68,12 @@ def target_errors(model: FormationModel, target: FloatArray, trajectory: FloatAr
     all samples at once; without, one Procrustes alignment per sample.
     """
     if model.orient_edges.shape[0] and trajectory.ndim == 3:
-        diff = trajectory - trajectory.mean(axis=1, keepdims=True) - (target - target.mean(axis=0))
-        out: FloatArray = np.sqrt(np.sum(diff * diff, axis=(1, 2)))
+        shape = target - target.mean(axis=0)
+        out: FloatArray = np.empty(trajectory.shape[0])
+        for k in range(0, trajectory.shape[0], 256):  # in blocks of samples: no (T, n, d) temporaries
+            part = trajectory[k: k + 256]
+            diff = part - part.mean(axis=1, keepdims=True) - shape
+            out[k: k + 256] = np.sqrt(np.sum(diff * diff, axis=(1, 2)))
         return out
     return np.array([np.linalg.norm(p - nearest_target(model, target, p)) for p in trajectory])
 
