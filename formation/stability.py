@@ -47,7 +47,6 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.linalg import solve_discrete_lyapunov
 
 from formation.kinematics import local_to_world
 from formation.model import FormationModel
@@ -280,6 +279,8 @@ def _stationary(loop: DelayedLoop, dt: float, delay: int,
     """The noise-driven loop on the quotient of the trivial motions: its transition ``C22``, the
     stationary covariance ``P`` of its state per unit ``sigma^2`` and the map of the state to the
     distance errors (see :func:`noise_gain`); None if the loop is not stable."""
+    from scipy.linalg import solve_discrete_lyapunov  # (a sweep's worker that only simulates never needs scipy)
+
     N = loop.size
     C = companion(loop, dt, delay, plant)
     _, qc = _quotient_basis(loop, delay, plant)
