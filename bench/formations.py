@@ -48,7 +48,11 @@ def ring_positions(n: int, spacing: float = 1.5) -> np.ndarray:
 def ring_spec(n: int, ticks: int, dt: float = 0.01, jitter: float = 0.1, seed: int = 0, spacing: float = 1.5) -> str:
     """TOML text of the ring: agent i senses i +- 1 and i +- 2 (4 neighbours each, ``n`` >= 5 agents),
     desired distances from the exact circle positions, edge (1, 2) with the orientation constraint,
-    initial positions the target perturbed by a seeded Gaussian of ``jitter`` m; ``ticks`` periods of ``dt`` s."""
+    initial positions the target perturbed by a seeded Gaussian of ``jitter`` m; ``ticks`` periods of ``dt`` s.
+
+    Rigid with full rank 2n - 3 (three redundant edges), but soft: its slowest non-trivial mode
+    bends the whole ring, so the smallest non-zero singular value of the rigidity matrix falls like
+    1/n^2."""
     if n < 5:
         raise ValueError(f"ring: expected at least 5 agents (each senses i +- 1 and i +- 2), got {n}")
     rng = np.random.default_rng(seed)

@@ -18,7 +18,7 @@ _EPILOG = (
     "error). The grid is their cartesian product, run for seeds S..S+N-1 (S = the spec's run.seed). "
     "Re-running a command skips the runs already in DIR/results.csv, whichever machine or cluster ran them; "
     "several commands may add to one DIR (same spec), and the report covers every row. Without a scheduler the "
-    "runs go to a local Dask cluster of --jobs worker processes, or a process pool for a small reference sweep "
+    "runs go to a local Dask cluster of --jobs worker processes, or a process pool for a small sweep "
     "(--jobs 1: this process). See docs/sweeps.md."
 )
 
@@ -53,14 +53,18 @@ def register(sub: Any) -> None:
     p.add_argument("--seeds", type=int, default=1, metavar="N", help="runs per point, seeds S..S+N-1 (default 1)")
     p.add_argument("--duration", type=float, metavar="SECONDS",
                    help="override run.duration of every run (default: the spec's)")
-    p.add_argument("--backend", choices=("reference", "zenoh"), default="reference",
-                   help="reference simulator (default) or the distributed Zenoh emulation, in each worker")
+    p.add_argument("--backend", choices=("batched", "reference", "zenoh"), default="batched",
+                   help="batched: the reference simulator with the runs that share a graph, tick count, law and "
+                        "robot model stacked on one batch axis, in chunks (default; one Dask task per chunk; the "
+                        "same results.csv as reference, byte for byte); reference: one run at a time; zenoh: the "
+                        "distributed Zenoh emulation, in each worker")
     p.add_argument("--jobs", type=int, metavar="N",
-                   help="local worker processes (default: the CPU count for reference, 1 for zenoh); 1 runs "
-                        "everything in this process; not with --scheduler")
+                   help="local worker processes (default: the CPU count for batched and reference, 1 for zenoh); "
+                        "1 runs everything in this process; not with --scheduler")
     p.add_argument("--scheduler", metavar="ADDRESS",
                    help="run on the Dask cluster whose scheduler is at ADDRESS (e.g. tcp://10.0.0.1:8786; default: "
-                        "$DASK_SCHEDULER_ADDRESS, else this machine), one task per run")
+                        "$DASK_SCHEDULER_ADDRESS, else this machine), one task per chunk of batched runs (per run for "
+                        "--backend reference or zenoh)")
     p.add_argument("--port-base", type=int, metavar="PORT",
                    help="zenoh, local: the run of worker k uses router port PORT+k (default: each run picks a free "
                         "port)")
@@ -127,7 +131,7 @@ def cmd_sweep(args: argparse.Namespace, make_engine: Callable[..., Engine] | Non
                       misalign_pattern=args.misalign_pattern, gain=args.gain, dt=args.dt, law=args.law,
                       dynamics=args.dynamics)
     address = scheduler_address(args)
-    jobs = args.jobs if args.jobs is not None else ((os.cpu_count() or 1) if args.backend == "reference" else 1)
+    jobs = args.jobs if args.jobs is not None else ((os.cpu_count() or 1) if args.backend != "zenoh" else 1)
     if args.port_base is not None and args.port_base + jobs - 1 > 65535:
         raise UsageError(f"--port-base: ports {args.port_base}..{args.port_base + jobs - 1} exceed 65535")
     seeds = tuple(range(spec.run.seed, spec.run.seed + args.seeds))

@@ -9,7 +9,7 @@ from typing import ClassVar
 
 import numpy as np
 
-from formation.law import AgentTables, BoolArray, Compass, Exchange, FloatArray, Tables, Vectors
+from formation.law import AgentTables, BoolArray, Compass, Exchange, FloatArray, Law, Tables, Vectors
 from formation.laws.displacement import Displacement
 from formation.registry import Parameter
 
@@ -100,3 +100,15 @@ class BadDefault(Displacement):
     """Broken: a parameter whose default is not valid for its kind."""
 
     parameters: ClassVar[tuple[Parameter, ...]] = (Parameter("shape_gain", -1.0, "positive", "1/s", "k"),)
+
+
+class UnbatchedDisplacement(Displacement):
+    """The displacement law declaring that its runs may not share a batch (a sweep runs them one by one)."""
+
+    batchable: ClassVar[bool] = False
+
+
+class AgentOnlyDisplacement(Displacement):
+    """The displacement law written as its per-agent form only: the batched form is derived."""
+
+    batch = Law.batch  # (undoes the parent's: this law has no batched form of its own)

@@ -29,6 +29,7 @@ CASES = [
     ("ros2_bridge.py", ["--reps", "-1"], "--reps: expected an integer >= 1, got -1"),
     ("crash_rows.py", ["--after", "0"], "--after: expected a number > 0, got 0"),
     ("crash_rows.py", ["--repeat", "0"], "--repeat: expected an integer >= 1, got 0"),
+    ("batched_sweep.py", ["--rounds", "0"], "--rounds: expected an integer >= 1, got 0"),
 ]
 
 
