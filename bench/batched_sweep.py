@@ -159,7 +159,7 @@ def sweep_10k(rounds: int, work: Path) -> dict[str, Any]:
 
 
 def analysis_time(path: Path) -> float:
-    code = ("import time, sys; from formation.spec import load_spec; from formation.analysis import analyse; "
+    code = ("import time, sys; from formation.plugins import load_spec; from formation.analysis import analyse; "
             f"s = load_spec({str(path)!r}); t = time.perf_counter(); analyse(s); print(time.perf_counter() - t)")
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=ROOT,
                           env={**os.environ, "OPENBLAS_NUM_THREADS": "1"})

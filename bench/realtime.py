@@ -221,7 +221,9 @@ def report(results: dict[str, Any]) -> str:
 
 def markdown(doc: dict[str, Any]) -> str:
     """The section of docs/performance.md for a ``bench/realtime.py`` document."""
-    return ("## Real time against its floor (`bench/realtime.py`)\n\n"
+    title = ("Real time: where the router runs (`bench/realtime.py --router-in-coordinator`)"
+             if "--router-in-coordinator" in doc["command"] else "Real time against its floor (`bench/realtime.py`)")
+    return (f"## {title}\n\n"
             "Stale commands and lost readings at dt = 0.01 s, min / median / max over interleaved pairs: the "
             "minimal push pattern (`bench/realtime_pattern.py`, the router in the coordinator's process) and "
             "then the emulator. *Within*: emulator <= max(1.5 x pattern, pattern + 2 points) in a pair; for "

@@ -37,9 +37,11 @@ from formation.spec import (
 )
 
 #: Plug-ins made while parsing, keyed by the section they were made from (each parameter is
-#: validated once: here, when the plug-in is made).
+#: validated once: here, when the plug-in is made). At most :data:`MAX_MADE` of each are kept (a
+#: sweep over many gains makes many sections; past the bound the cache starts again).
 _LAWS: dict[ControlSpec, Law] = {}
 _ROBOTS: dict[DynamicsSpec, Dynamics] = {}
+MAX_MADE = 4096
 
 
 @dataclass(frozen=True)
@@ -63,6 +65,8 @@ def make_law(control: ControlSpec) -> Law:
     """The law of a ``[control]`` section (made, and its parameters validated, once per section)."""
     law = _LAWS.get(control)
     if law is None:
+        if len(_LAWS) >= MAX_MADE:
+            _LAWS.clear()
         cls = LAWS.resolve(control.law, "control.law")[1]
         law = _LAWS[control] = cls(law_values(control, cls.parameters), path="control", name=control.law)
     return law
@@ -72,6 +76,8 @@ def make_dynamics(dynamics: DynamicsSpec) -> Dynamics:
     """The robot model of a ``[dynamics]`` section (made once per section)."""
     robot = _ROBOTS.get(dynamics)
     if robot is None:
+        if len(_ROBOTS) >= MAX_MADE:
+            _ROBOTS.clear()
         cls = DYNAMICS.resolve(dynamics.model, "dynamics.model")[1]
         robot = _ROBOTS[dynamics] = cls(dict(dynamics.parameters), path="dynamics", name=dynamics.model)
     return robot
@@ -143,6 +149,8 @@ def _parse_control(t: Mapping[str, Any], relative_to: Path | None) -> ControlSpe
         law=name,
         parameters=tuple((k, v) for k, v in law.values.items() if k not in COMMON_GAINS),
     )
+    if len(_LAWS) >= MAX_MADE:
+        _LAWS.clear()
     _LAWS[control] = law
     return control
 
@@ -160,6 +168,8 @@ def _parse_dynamics(t: Mapping[str, Any], relative_to: Path | None) -> DynamicsS
                                            f"set model = {owners[0]!r})")
     robot = cls(given, path="dynamics", name=name)
     dynamics = DynamicsSpec(name, tuple(robot.values.items()))
+    if len(_ROBOTS) >= MAX_MADE:
+        _ROBOTS.clear()
     _ROBOTS[dynamics] = robot
     return dynamics
 
