@@ -8,7 +8,14 @@ Gaussian of ``jitter`` metres, so the run converges to the prescribed target.
 
 from __future__ import annotations
 
+import re
+from pathlib import Path
+from typing import Literal
+
 import numpy as np
+
+#: The repository (the parent of ``bench/``).
+ROOT = Path(__file__).resolve().parent.parent
 
 
 def strip_positions(n: int, side: float = 2.0) -> np.ndarray:
@@ -70,3 +77,16 @@ def ring_spec(n: int, ticks: int, dt: float = 0.01, jitter: float = 0.1, seed: i
     lines += ["[[orientation]]", "agents = [1, 2]", f"vector = [{float(v[0])!r}, {float(v[1])!r}]", ""]
     lines += ["[run]", f"dt = {dt}", f"duration = {ticks * dt!r}", f"seed = {seed}", ""]
     return "\n".join(lines)
+
+
+def spec_file(n: int, ticks: int, tmp: Path, family: Literal["strip", "ring"], dt: float = 0.01) -> Path:
+    """A benchmark spec written into ``tmp``: the paper's rectangle for ``n`` = 4, else the ``family``
+    formation of ``n`` agents; ``ticks`` periods of ``dt`` s (the rectangle keeps its own dt)."""
+    path = tmp / f"{family}_{n}.toml"
+    if n == 4:
+        text = (ROOT / "specs" / "rectangle_2d.toml").read_text()
+        text = re.sub(r"(?m)^duration = .*$", f"duration = {ticks * dt!r}", text)
+    else:
+        text = strip_spec(n, ticks, dt) if family == "strip" else ring_spec(n, ticks, dt)
+    path.write_text(text)
+    return path

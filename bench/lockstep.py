@@ -41,7 +41,6 @@ import argparse
 import json
 import os
 import platform
-import re
 import statistics
 import subprocess
 import sys
@@ -49,7 +48,7 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
-from formations import strip_spec
+from formations import spec_file
 from record import cpu_model, spread, write
 
 from coordinator.steal import cpu_time, stolen_since
@@ -64,15 +63,8 @@ BASE_TICKS = 2000
 
 
 def spec_for(n: int, ticks: int, tmp: Path) -> Path:
-    """The benchmark spec with ``n`` agents and ``ticks`` periods."""
-    path = tmp / f"bench_{n}.toml"
-    if n == 4:
-        text = (ROOT / "specs" / "rectangle_2d.toml").read_text()
-        text = re.sub(r"(?m)^duration = .*$", f"duration = {ticks * 0.01!r}", text)
-    else:
-        text = strip_spec(n, ticks)
-    path.write_text(text)
-    return path
+    """The benchmark spec with ``n`` agents and ``ticks`` periods: the rectangle, or the strip."""
+    return spec_file(n, ticks, tmp, "strip")
 
 
 def queries_per_tick(spec: Path) -> int:

@@ -34,7 +34,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import re
 import statistics
 import subprocess
 import sys
@@ -44,7 +43,7 @@ from pathlib import Path
 from typing import Any
 
 import record
-from formations import ring_spec
+from formations import spec_file
 from lockstep import graph_file
 
 from coordinator.steal import cpu_time, stolen_since
@@ -66,14 +65,7 @@ def int_list(parser: argparse.ArgumentParser, flag: str, text: str, low: int) ->
 
 def spec_for(n: int, ticks: int, tmp: Path) -> Path:
     """The rectangle (4 agents) or the ring of ``n`` agents, ``ticks`` periods of :data:`DT`."""
-    path = tmp / f"realtime_{n}.toml"
-    if n == 4:
-        text = (ROOT / "specs" / "rectangle_2d.toml").read_text()
-        text = re.sub(r"(?m)^duration = .*$", f"duration = {ticks * DT!r}", text)
-    else:
-        text = ring_spec(n, ticks, DT)
-    path.write_text(text)
-    return path
+    return spec_file(n, ticks, tmp, "ring", DT)
 
 
 def emulator(spec: Path, out: Path, *extra: str) -> dict[str, Any]:

@@ -27,6 +27,8 @@ from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 from typing import Any
 
+from formation.outputs import atomic_write_bytes
+
 #: The repository (the parent of ``bench/``): for the commit only.
 ROOT = Path(__file__).resolve().parent.parent
 #: Where the committed results live.
@@ -85,9 +87,7 @@ def write(path: str | Path, bench: str, results: Any, argv: Sequence[str] | None
            "results": results}
     target = Path(path)
     target.parent.mkdir(parents=True, exist_ok=True)
-    tmp = target.with_name(f".{target.name}.tmp{os.getpid()}")
-    tmp.write_text(json.dumps(doc, indent=2) + "\n")
-    tmp.replace(target)
+    atomic_write_bytes(target, (json.dumps(doc, indent=2) + "\n").encode())
     return target
 
 

@@ -31,9 +31,11 @@ What a process keeps by design: the coordinator appends its trajectory to ``traj
 every 0.25 s and holds only those rows (a bounded buffer), so its whole growth is checked; the
 agents and the coordinator keep at most ``MAX_SAMPLES`` timing samples of each statistic, a
 uniform sample of the whole run (``protocol/samples.py``: at most 0.8 MB each, 2.4 MB for an
-agent). The recorder is checked against ``--recorder-limit-mb`` (30 MB): its growth is inside the
-Rerun SDK, which keeps memory for the rows it wrote to the file (the open upstream issue
-rerun-io/rerun#12623). With recording on, the run must end with its recording ``complete``.
+agent). The recorder is checked against ``--recorder-limit-mb`` (30 MB): the Rerun SDK keeps an
+entry of the file's manifest for every chunk written until the file is closed, so the recorder
+writes the recording in segments (``recording/segments.py``) and holds at most a segment's
+manifest. With recording on, the run must end with its recording ``complete``, and every segment
+must pass ``rerun rrd verify``.
 ``--strict`` checks the whole growth of every process.
 """
 
@@ -57,10 +59,13 @@ from types import FrameType
 from typing import Any
 
 from lockstep import spec_for
+from record import write
 from watch import descendants, role
 
-from formation.outputs import atomic_write_bytes
+from formation.errors import RunError
 from recording.recorder import resident_mb
+from recording.segments import segments_of
+from recording.verify import verify_recording
 from recording.viewer import stop
 from transport.processes import die_with_parent, wait_gone
 
@@ -79,9 +84,12 @@ def process_name(pid: int) -> str | None:
     if kind != "agent":
         return kind
     try:
+        name = Path(f"/proc/{pid}/comm").read_text().strip()
         args = Path(f"/proc/{pid}/cmdline").read_bytes().decode().split("\0")
     except OSError:
         return None
+    if name.startswith("agent-"):  # forked by `formation agents` (the parent's command line): its name says
+        return name
     return f"agent-{args[args.index('--id') + 1]}" if "--id" in args[:-1] else None
 
 
@@ -183,7 +191,16 @@ def soak(spec: Path, out: Path, record: bool, every: float, duration: float, ver
 
 
 #: Why the recorder has a limit of its own (without --strict).
-RECORDER_UPSTREAM = "the Rerun SDK's memory grows with the rows it writes, rerun-io/rerun#12623"
+RECORDER_UPSTREAM = "the file's manifest, up to a segment's worth: recording/segments.py"
+
+
+def verified(path: Path) -> bool:
+    """Whether ``rerun rrd verify`` passes on ``path``."""
+    try:
+        verify_recording(path)
+    except RunError:
+        return False
+    return True
 
 
 def report(result: dict[str, Any], duration: float, warmup: float, n: int, limit: float,
@@ -208,6 +225,10 @@ def report(result: dict[str, Any], duration: float, warmup: float, n: int, limit
         names = [m for m in rows if m == kind or m.startswith(f"{kind}-")]
         have = [m for m in names if rows[m]["growth_mb"] is not None]
         if not names:
+            if kind == "recorder" and not record:
+                continue
+            print(f"{kind:<12} {0:>5} {'(no such process found)':>26}")
+            ok = False  # (a process the soak cannot see is not a process that stayed flat)
             continue
         if not have:
             print(f"{kind:<12} {len(names):>5} {'(too few samples)':>26}")
@@ -249,8 +270,16 @@ def report(result: dict[str, Any], duration: float, warmup: float, n: int, limit
     ok &= s.get("status") == "completed" and not lost
     if record:
         ok &= doc["run"]["recording"] == "complete"
+        segments = result["segments"]
+        doc["run"]["segments"] = segments
+        ok &= bool(segments) and all(seg["verified"] for seg in segments)
     print(f"\nrun: status {s.get('status')}, {s.get('ticks')} ticks, lost agents: {lost or 'none'}, "
           f"recording {doc['run']['recording']}")
+    if record:
+        size = sum(seg["mb"] for seg in result["segments"])
+        bad = [seg["file"] for seg in result["segments"] if not seg["verified"]]
+        print(f"recording: {len(result['segments'])} segments, {size:.1f} MB, "
+              f"{'each verified' if not bad else 'NOT verified: ' + ', '.join(bad)}")
     if timing:
         print(f"stale commands {100 * (timing['stale_command_fraction'] or 0):.3f} %, lost readings "
               f"{100 * (timing['lost_reading_fraction'] or 0):.3f} %; "
@@ -260,6 +289,48 @@ def report(result: dict[str, Any], duration: float, warmup: float, n: int, limit
         print(f"processes still there after the run, killed: {result['killed']}")
         ok = False
     return doc, ok
+
+
+def markdown(doc: dict[str, Any]) -> str:
+    """The section of docs/performance.md for a results document of this script (:mod:`record`)."""
+    r = doc["results"]
+    run = r.get("run") or {}
+    lines = ["## Long runs (`bench/soak.py`)", "",
+             f"{r['agents']} agents (the triangulated strip) in real time at dt = {DT} s for {r['minutes']:g} minutes, "
+             f"recording {'on' if r['record'] else 'off'}; resident memory (VmRSS) every {r['every_s']:g} s, after a "
+             f"{r['warmup_s']:.0f} s warm-up and at the end of the run:", "",
+             "| process | count | start MB (median) | end MB (median) | largest growth MB | its slope MB/h "
+             "| limit MB |",
+             "|---|---|---|---|---|---|---|"]
+    for kind in KINDS:
+        k = r["kinds"].get(kind)
+        if k is None:
+            if kind != "recorder" or r["record"]:
+                lines.append(f"| {kind} | not sampled | | | | | |")
+            continue
+        slope = k.get("slope_mb_per_h_of_worst")
+        lines.append(f"| {kind} | {k['count']} | {k['start_mb_median']:.1f} | {k['end_mb_median']:.1f} | "
+                     f"{k['growth_mb_max']:.2f} | {'-' if slope is None else f'{slope:.2f}'} | {k['limit_mb']:g} |")
+    lines.append("")
+    segments = run.get("segments") or []
+    if segments:
+        size = sum(seg["mb"] for seg in segments)
+        verified = "each verified" if all(seg["verified"] for seg in segments) else "NOT all verified"
+        lines.append(f"The recording: status {run.get('recording')}, {len(segments)} segments, {size:.0f} MB "
+                     f"({verified} by `rerun rrd verify`).")
+    ages = run.get("reading_age_ms") or {}
+    stale, lost = run.get("stale_command_fraction"), run.get("lost_reading_fraction")
+    if stale is not None and lost is not None:
+        lines.append(f"The run: {run.get('status')}, {run.get('ticks')} ticks, lost agents: "
+                     f"{run.get('lost_agents') or 'none'}; stale commands {100 * stale:.3f} %, lost readings "
+                     f"{100 * lost:.3f} %, reading age median {ages.get('median', 0):.2f} ms, p99 "
+                     f"{ages.get('p99', 0):.2f} ms.")
+    if r.get("note"):
+        lines.append(r["note"])
+    load = r.get("load_average")
+    lines.append(f"Passed: {'yes' if r['passed'] else 'no'}" + (f" (load average at the end {load[0]:.1f})."
+                                                                 if load else "."))
+    return "\n".join(lines)
 
 
 def main() -> int:
@@ -293,15 +364,16 @@ def main() -> int:
         print(f"soak: {args.agents} agents, real time at dt = {DT} s for {duration:.0f} s, recording "
               f"{'off' if args.no_record else 'on'}, RSS every {args.every:g} s", flush=True)
         result = soak(spec, tmp / "out", not args.no_record, args.every, duration, args.verbose)
+        result["segments"] = [{"file": seg.name, "mb": seg.stat().st_size / 1e6, "verified": verified(seg)}
+                              for seg in segments_of(tmp / "out" / "recording.rrd")]
     doc, ok = report(result, duration, warmup, args.agents, args.limit_mb, args.strict, args.recorder_limit_mb,
                      not args.no_record)
     doc.update({"agents": args.agents, "minutes": args.minutes, "record": not args.no_record, "every_s": args.every,
                 "warmup_s": warmup, "limit_mb": args.limit_mb, "passed": ok,
                 "series": {name: s.samples for name, s in result["series"].items()},
-                "machine": {"cores": os.cpu_count(), "time": time.strftime("%Y-%m-%d %H:%M"),
-                            "load_average": os.getloadavg()}})
+                "load_average": os.getloadavg()})
     if args.json:
-        atomic_write_bytes(Path(args.json), json.dumps(doc, indent=2).encode())
+        write(args.json, "soak", doc)
     if result["interrupted"]:
         print("soak: interrupted; the run's processes are stopped", file=sys.stderr)
         return 130

@@ -54,6 +54,21 @@ class Simulation:
     summary: Summary
 
 
+def _loaded(spec: FormationSpec | str | Path, analysis: Analysis | None = None) -> tuple[FormationSpec, Analysis]:
+    """``spec`` (loaded if a path) and its analysis (``analysis`` if given); a bad spec file's
+    :class:`~formation.errors.SpecError` names the file."""
+    from formation.analysis import analyse
+
+    if not isinstance(spec, FormationSpec):
+        path = str(spec)
+        spec = load_spec(path)
+        try:
+            return spec, analyse(spec)
+        except SpecError as err:
+            raise err.with_source(path) from None
+    return spec, analysis if analysis is not None else analyse(spec)
+
+
 def simulate(spec: FormationSpec | str | Path, *, ticks: int | None = None, stride: int = 1,
              progress: Callable[[int, NDArray[np.float64]], None] | None = None,
              progress_every: int = 100, analysis: Analysis | None = None) -> Simulation:
@@ -63,19 +78,10 @@ def simulate(spec: FormationSpec | str | Path, *, ticks: int | None = None, stri
 
     Raises :class:`~formation.errors.SpecError` for a bad or ill-posed spec.
     """
-    from formation.analysis import analyse
     from formation.metrics import summarise
     from formation.reference import simulate as reference
 
-    if not isinstance(spec, FormationSpec):
-        path = str(spec)
-        spec = load_spec(path)
-        try:
-            analysis = analyse(spec)
-        except SpecError as err:
-            raise err.with_source(path) from None
-    elif analysis is None:
-        analysis = analyse(spec)
+    spec, analysis = _loaded(spec, analysis)
     model = analysis.model
     traj = reference(model, ticks=ticks, stride=stride, progress=progress, progress_every=progress_every)
     summary = summarise(
@@ -150,21 +156,12 @@ def simulate_batch(spec: FormationSpec | str | Path, *, seeds: Iterable[int] = (
     ``stride``-th state is kept. Raises :class:`~formation.errors.SpecError` for a bad spec or a
     bad value, ValueError for an unknown axis.
     """
-    from formation.analysis import analyse
     from formation.batch import NotBatchableError, batch_key, simulate_models
     from formation.metrics import distance_errors, measured_rate, summarise, target_errors
     from formation.model import compile_model
     from formation.reference import simulate as reference
 
-    if not isinstance(spec, FormationSpec):
-        path = str(spec)
-        spec = load_spec(path)
-        try:
-            analysis = analyse(spec)
-        except SpecError as err:
-            raise err.with_source(path) from None
-    else:
-        analysis = analyse(spec)
+    spec, analysis = _loaded(spec)
     axes = dict(overrides or {})
     unknown = sorted(set(axes) - set(BATCH_AXES))
     if unknown:

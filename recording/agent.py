@@ -11,18 +11,15 @@ earlier one) are grey.
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
 from formation.model import FormationModel
 from recording import entities as ent
-from recording.stream import line_strips, time_columns
+from recording.stream import Stream, line_strips, time_columns
 from recording.world import scale_of
-
-if TYPE_CHECKING:
-    import rerun as rr
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
@@ -31,7 +28,7 @@ BoolArray = NDArray[np.bool_]
 class AgentViewLog:
     """Logs one agent's measurements and commands into a recording stream."""
 
-    def __init__(self, rec: rr.RecordingStream, model: FormationModel, agent_id: int) -> None:
+    def __init__(self, rec: Stream, model: FormationModel, agent_id: int) -> None:
         import rerun as rr
 
         self.rr = rr

@@ -49,7 +49,8 @@ def register(sub: Any) -> None:
     p.set_defaults(handler=cmd_recorder)
 
     p = sub.add_parser("view", help="open a run's recording in the Rerun viewer",
-                       description="Open DIR/recording.rrd with its default layout: in the native viewer, or with "
+                       description="Open DIR/recording.rrd (with its later segments, if a long run wrote some) "
+                                   "with its default layout: in the native viewer, or with "
                                    "--web served to a browser on loopback (prints the URL; Ctrl-C stops it).")
     p.add_argument("dir", metavar="DIR", help="output directory of formation run/simulate")
     p.add_argument("--web", action="store_true", help="serve the web viewer on 127.0.0.1 instead of the native one")
@@ -116,16 +117,19 @@ def cmd_view(args: argparse.Namespace) -> int:
     from formation.trajectory_stream import salvage
 
     salvage(out)  # (a coordinator started by hand that died left trajectory.stream: now trajectory.npz)
+    from recording.segments import segments_of
+
+    rrds = segments_of(rrd)  # (a long run's recording is in segments: one recording)
 
     if not args.web:
-        return run_native(rrd)
+        return run_native(rrds)
     _port(args.web_port, "--web-port")
     _port(args.grpc_port, "--grpc-port")
     if args.web_port == args.grpc_port:
         raise UsageError(f"--web-port and --grpc-port must differ, both are {args.web_port}")
     previous = signal.signal(signal.SIGTERM, raise_terminated)  # SIGTERM stops the server like Ctrl-C (exit 143)
     try:
-        with serve_web(rrd, args.web_port, args.grpc_port) as viewer:
+        with serve_web(rrds, args.web_port, args.grpc_port) as viewer:
             print(viewer.url, flush=True)
             print("serving on 127.0.0.1; press Ctrl-C to stop", file=sys.stderr, flush=True)
             viewer.proc.wait()

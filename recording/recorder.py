@@ -29,6 +29,7 @@ from protocol.telemetry import Telemetry, WorldRows
 from recording import entities as ent
 from recording.agent import AgentViewLog
 from recording.blueprint import default_blueprint
+from recording.segments import SEGMENT_CHUNKS, SegmentedStream
 from recording.stream import open_stream, set_time, time_columns
 from recording.world import WorldLog
 
@@ -73,19 +74,20 @@ class Ledger:
 
 
 class RunRecorder:
-    """Writes ``out_dir/recording.rrd`` for the run of ``analysis`` (and streams to ``live_url``, if given)."""
+    """Writes ``out_dir/recording.rrd`` for the run of ``analysis`` (and streams to ``live_url``, if given):
+    in segments of ``segment_chunks`` chunks (:mod:`recording.segments`) when the run is long."""
 
-    def __init__(self, analysis: Analysis, out_dir: Path, recording_id: str, live_url: str | None = None) -> None:
+    def __init__(self, analysis: Analysis, out_dir: Path, recording_id: str, live_url: str | None = None,
+                 segment_chunks: int = SEGMENT_CHUNKS) -> None:
         self.model = model = analysis.model
         self.spec = model.spec
         self.dt = self.spec.run.dt
         self.path = Path(out_dir) / RECORDING
-        self.rec = open_stream(recording_id, self.path, default_blueprint(self.spec), live_url)
+        self.rec = SegmentedStream(open_stream(recording_id, self.path, default_blueprint(self.spec), live_url),
+                                   self.path, live_url, segment_chunks)
         self.world_log = WorldLog(self.rec, model, analysis.target)
-        self.world_log.log_static()
         self.views = {int(a): AgentViewLog(self.rec, model, int(a)) for a in model.ids}
-        for view in self.views.values():
-            view.log_static()
+        self._log_static()
         self.ledger = Ledger()
         self.mode: str | None = None
         self.chunk_s = LIVE_CHUNK_S if live_url else CHUNK_S
@@ -98,6 +100,12 @@ class RunRecorder:
         self.closed = False
         self.note(f"run start: spec {self.spec.name!r}, {model.n} agents, {model.d}-D, {model.edges.shape[0]} edges, "
                   f"{model.orient_edges.shape[0]} orientation edges, dt = {self.dt} s (formation recorder)")
+
+    def _log_static(self) -> None:
+        """The static layer (the target, the edges, each agent's frame): at the start of every segment."""
+        self.world_log.log_static()
+        for view in self.views.values():
+            view.log_static()
 
     def _wall(self, wall: FloatArray) -> FloatArray | None:
         return wall if self.mode == "realtime" else None
@@ -131,8 +139,9 @@ class RunRecorder:
         """Whether rows have waited long enough to be sent (for a caller that polls)."""
         return time.monotonic() - self._since >= self.chunk_s
 
-    def flush(self) -> None:
-        """Send every row received so far to Rerun (the newest world row waits for its velocity)."""
+    def flush(self, rotate: bool = True) -> None:
+        """Send every row received so far to Rerun (the newest world row waits for its velocity); then,
+        if ``rotate`` and the segment is full, go on in the next one."""
         t0 = time.perf_counter()
         if self._world:
             batches, self._world = self._world, []
@@ -142,6 +151,9 @@ class RunRecorder:
                 self._log_view(views)
                 views.clear()
         self._since = math.inf
+        if rotate and self.rec.rotate_if_full():
+            self._log_static()
+            self.note(f"recording: segment {self.rec.segment} ({self.rec.segment_file.name}) starts here")
         self.busy_s += time.perf_counter() - t0
 
     def _log_world_rows(self, rows: WorldRows) -> None:
@@ -208,7 +220,7 @@ class RunRecorder:
         if self.closed:
             return 0
         self.closed = True
-        self.flush()
+        self.flush(rotate=False)
         if self._pending is not None and self._pending.ticks.size:
             pend = self._pending  # the final state: positions only (nothing was commanded there)
             self._log_world(pend.ticks, pend.p, None, pend.wall, pend.s)
@@ -219,6 +231,9 @@ class RunRecorder:
                       f"keep up, or they were lost on the way; those ticks are missing from the recording", "WARN")
         if self.ledger.garbage:
             self.note(f"recorder: {self.ledger.garbage} malformed messages dropped", "WARN")
+        if self.rec.segment:
+            self.note(f"recording: {self.rec.segment + 1} segments, {self.path.name} to {self.rec.segment_file.name}: "
+                      f"open them together (formation view does)")
         self.note(f"recording cost: {1e3 * self.busy_s:.0f} ms of logging in the recorder", "DEBUG")
         set_time(self.rec, *self._last)
         self.rec.flush()

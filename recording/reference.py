@@ -30,6 +30,7 @@ from formation.spec import FormationSpec
 from recording import entities as ent
 from recording.agent import AgentViewLog
 from recording.blueprint import default_blueprint
+from recording.segments import remove_later_segments
 from recording.stream import open_stream, time_columns
 from recording.world import WorldLog
 
@@ -171,6 +172,7 @@ def record_trajectory(spec: FormationSpec, analysis: Analysis, traj: Trajectory,
         world.log_event(text, "INFO", int(ticks[-1]), float(traj.t[-1]), None)
         rec.flush()
         rec.disconnect()
+    remove_later_segments(final)  # (of an earlier, longer run into the same directory)
     return final
 
 

@@ -108,6 +108,7 @@ def colour_pixels(img: NDArray[np.uint8], colour: tuple[int, ...], tol: int = 12
 
 def main(argv: list[str] | None = None) -> int:
     """``python -m recording.screenshot DIR --out PNG``: screenshot DIR/recording.rrd in the web viewer."""
+    from recording.segments import segments_of
     from recording.viewer import serve_web
 
     ap = argparse.ArgumentParser(prog="python -m recording.screenshot", description=main.__doc__)
@@ -124,7 +125,7 @@ def main(argv: list[str] | None = None) -> int:
         rrd = Path(args.dir) / "recording.rrd"
         if not rrd.is_file():
             raise UsageError(f"{args.dir}: no recording.rrd")
-        with serve_web(rrd, args.web_port, args.grpc_port) as viewer:
+        with serve_web(segments_of(rrd), args.web_port, args.grpc_port) as viewer:
             capture(viewer.url, Path(args.out), timeout_s=args.timeout)
     except FormationError as err:
         print(f"screenshot: error: {err}", file=sys.stderr)

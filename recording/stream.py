@@ -11,7 +11,7 @@ import importlib.util
 import shutil
 import sys
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
@@ -21,6 +21,17 @@ from recording.entities import APP_ID, SIM_TIME, TICK, WALL_TIME
 
 if TYPE_CHECKING:
     import rerun as rr
+
+
+class Stream(Protocol):
+    """What the logs write to: a :class:`rerun.RecordingStream`, or a
+    :class:`~recording.segments.SegmentedStream` (which forwards to one)."""
+
+    def send_columns(self, *args: Any, **kwargs: Any) -> Any: ...
+
+    def log(self, *args: Any, **kwargs: Any) -> Any: ...
+
+    def set_time(self, *args: Any, **kwargs: Any) -> Any: ...
 
 
 def open_stream(recording_id: str, path: Path, blueprint: Any | None = None,
@@ -79,7 +90,7 @@ def line_strips(points: NDArray[np.floating[Any]], lengths: NDArray[np.int64], d
     return pa.ListArray.from_arrays(pa.array(offsets), values, type=dtype)
 
 
-def set_time(rec: rr.RecordingStream, tick: int, sim_time: float, wall_time: float | None = None) -> None:
+def set_time(rec: Stream, tick: int, sim_time: float, wall_time: float | None = None) -> None:
     """Set the stream's current time for row-wise ``log`` calls (text log, static-free events)."""
     rec.set_time(TICK, sequence=int(tick))
     rec.set_time(SIM_TIME, duration=float(sim_time))

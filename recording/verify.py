@@ -54,19 +54,22 @@ def salvage_recording(path: Path) -> bool:
 
 
 def salvage_if_unfinished(out: Path, who: str) -> None:
-    """Salvage ``out/recording.rrd`` (:func:`salvage_recording`) unless ``out/summary.json`` says
-    the recorder finished it; one line on stderr, prefixed with ``who``, when something was done or
-    failed. Used after ``formation run`` and before ``formation view`` (a recorder of a compose
-    stack or of a hand-started run that was killed leaves its file unfinished)."""
+    """Salvage ``out/recording.rrd`` (:func:`salvage_recording`), or the last of its segments
+    (:mod:`recording.segments`: the others were finished when the next began), unless
+    ``out/summary.json`` says the recorder finished it; one line on stderr, prefixed with ``who``,
+    when something was done or failed. Used after ``formation run`` and before ``formation view``
+    (a recorder of a compose stack or of a hand-started run that was killed leaves its file unfinished)."""
     from formation.outputs import read_summary
+    from recording.segments import segments_of
 
     try:
         status = read_summary(out).get("recording", {}).get("status", "")
     except (OSError, ValueError):
         status = ""  # no summary (the coordinator died too): check the file itself
-    path = out / "recording.rrd"
-    if status in ("complete", "incomplete", "none") or not path.is_file():
+    segments = segments_of(out / "recording.rrd")
+    if status in ("complete", "incomplete", "none") or not segments:
         return
+    path = segments[-1]
     try:
         if salvage_recording(path):
             why = f" ({status})" if status else ""

@@ -73,15 +73,16 @@ class WebViewer:
 
 
 @contextmanager
-def serve_web(rrd: Path, web_port: int = DEFAULT_WEB_PORT, grpc_port: int = DEFAULT_GRPC_PORT,
+def serve_web(rrds: Sequence[Path], web_port: int = DEFAULT_WEB_PORT, grpc_port: int = DEFAULT_GRPC_PORT,
               ready_timeout: float = 30.0) -> Iterator[WebViewer]:
-    """Serve ``rrd`` with the web viewer on loopback; yields once the HTTP port accepts connections."""
+    """Serve the files ``rrds`` (a recording's segments: one recording) with the web viewer on
+    loopback; yields once the HTTP port accepts connections."""
     if web_port == grpc_port:
         raise RunError(f"--web-port and --grpc-port must differ, both are {web_port}")
     for port in (web_port, grpc_port):
         if _port_open(LOOPBACK, port):
             raise RunError(f"port {port} on {LOOPBACK} is already in use")
-    cmd = [str(rerun_executable()), "--serve-web", str(rrd), "--web-viewer-port", str(web_port),
+    cmd = [str(rerun_executable()), "--serve-web", *map(str, rrds), "--web-viewer-port", str(web_port),
            "--port", str(grpc_port), "--bind", LOOPBACK]
     with tempfile.TemporaryFile() as log:  # not a pipe: nobody drains it while the viewer runs
         proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=log,
@@ -100,9 +101,10 @@ def serve_web(rrd: Path, web_port: int = DEFAULT_WEB_PORT, grpc_port: int = DEFA
             stop(proc)
 
 
-def run_native(rrd: Path, extra: Sequence[str] = ()) -> int:
-    """Open ``rrd`` in the native viewer and wait until it is closed; returns its exit code."""
-    cmd = [str(rerun_executable()), str(rrd), *extra]
+def run_native(rrds: Sequence[Path], extra: Sequence[str] = ()) -> int:
+    """Open the files ``rrds`` (a recording's segments: one recording) in the native viewer and
+    wait until it is closed; returns its exit code."""
+    cmd = [str(rerun_executable()), *map(str, rrds), *extra]
     proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stderr=subprocess.PIPE, preexec_fn=die_with_parent)
     try:
         _, err = proc.communicate()

@@ -20,7 +20,7 @@ integrator. The double integrator's velocity arrows are its velocity state.
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -29,10 +29,7 @@ from formation.metrics import distance_errors, orientation_errors_deg, potential
 from formation.model import FormationModel
 from recording import entities as ent
 from recording.blueprint import upright_path
-from recording.stream import line_strips, set_time, time_columns
-
-if TYPE_CHECKING:
-    import rerun as rr
+from recording.stream import Stream, line_strips, set_time, time_columns
 
 FloatArray = NDArray[np.float64]
 
@@ -96,7 +93,7 @@ def _pad3(v: FloatArray) -> FloatArray:
 class WorldLog:
     """Logs world truth of one formation into a recording stream (static layer + batches)."""
 
-    def __init__(self, rec: rr.RecordingStream, model: FormationModel, target: FloatArray) -> None:
+    def __init__(self, rec: Stream, model: FormationModel, target: FloatArray) -> None:
         import rerun as rr
 
         self.rr = rr

@@ -144,3 +144,30 @@ def test_view_salvages_an_unfinished_recording_first(tmp_path: Path, run_dir: Pa
     verify_recording(rrd)  # valid now
     salvaged = len(read_recording(rrd).rows("/world/positions", "Points2D:positions")[0])
     assert 0 < salvaged <= rows  # the readable prefix, nothing invented
+
+
+def test_view_opens_every_segment_and_salvages_the_last(tmp_path: Path, run_dir: Path) -> None:
+    """A long run's recording is in segments (``recording/segments.py``); the viewer gets them all,
+    in order, and a recorder killed mid-run left only the last one unfinished."""
+    run = tmp_path / "run"
+    shutil.copytree(run_dir, run)
+    first, last = run / "recording.rrd", run / "recording.001.rrd"
+    shutil.copyfile(first, last)  # (a valid segment: the same recording id)
+    os.truncate(last, last.stat().st_size - 200)
+    web, grpc = free_ports(2, within=PORT_RANGE)
+    proc = subprocess.Popen(formation("view", str(run), "--web", "--web-port", str(web), "--grpc-port", str(grpc)),
+                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert served_url(proc) == web_url(web, grpc)
+        (server,) = children_of(proc.pid)
+        args = Path(f"/proc/{server}/cmdline").read_bytes().split(b"\0")
+        assert args[1:4] == [b"--serve-web", bytes(first), bytes(last)]
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=20)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert f"formation view: the recording was not finished; kept what was written: {last}\n" in err
+    verify_recording(first)
+    verify_recording(last)

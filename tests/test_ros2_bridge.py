@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import itertools
 import json
+import re
 import struct
 import subprocess
 import threading
@@ -147,8 +148,9 @@ def check_tokens(tokens: set[str], domain: int, ids: list[int], node: str = "for
     assert len(nodes) == 1
     assert len(pubs) == len(parsed) - 1
     assert nodes[0].node == node
-    assert len(nodes[0].session_id) == 32
-    int(nodes[0].session_id, 16)
+    # the bridge's Zenoh session id as Zenoh writes it (so does rmw_zenoh): up to 32 hex digits,
+    # without leading zeros (31 digits in one run of 16)
+    assert re.fullmatch(r"[1-9a-f][0-9a-f]{0,31}", nodes[0].session_id), nodes[0].session_id
     assert {x.domain for x in parsed} == {domain}
     assert {x.session_id for x in parsed} == {nodes[0].session_id}
     keys = expected_keys(domain, ids)
