@@ -328,8 +328,9 @@ def markdown(doc: dict[str, Any]) -> str:
     if r.get("note"):
         lines.append(r["note"])
     load = r.get("load_average")
-    lines.append(f"Passed: {'yes' if r['passed'] else 'no'}" + (f" (load average at the end {load[0]:.1f})."
-                                                                 if load else "."))
+    verdict = "yes" if r["passed"] else "no"
+    at_end = f" (load average at the end {load[0]:.1f})." if load else "."
+    lines.append(f"Passed (the processes sampled, the run and its recording): {verdict}{at_end}")
     return "\n".join(lines)
 
 

@@ -2,7 +2,7 @@
 
 Rerun's file sink keeps, for every chunk it has written, an entry of the file's manifest (the
 footer it writes when the stream is closed): about 2 kB per chunk for the recorder's chunks, so
-the writer's memory grows with the run (+200 MB over 30 minutes of 10 agents in real time,
+the writer's memory grows with the run (+32 MB in 5 minutes of 10 agents in real time,
 rerun-sdk 0.47) and is given back only when the file is closed. :class:`SegmentedStream` closes
 the file after :data:`SEGMENT_CHUNKS` chunks and goes on in the next segment, with the same
 recording id: the writer's memory is bounded, and the segments are one recording. ``formation
