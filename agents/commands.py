@@ -77,8 +77,14 @@ def _run_agent(options: Any, keys: Any, analysis: Any, agent_id: int, args: argp
     drops = dropped_samples(agent_id, os.environ.get(DROP_SAMPLES_ENV, ""))
     config = AgentConfig(agent_id=agent_id, keys=keys, wait_coordinator_s=args.wait_coordinator,
                          telemetry=not args.no_record, drop_samples=drops)
-    with open_session(options) as session:  # (closed whatever happens)
-        return AgentProcess(analysis.model, config, session).run()
+    agent: AgentProcess | None = None
+    try:
+        with open_session(options) as session:  # (closed whatever happens)
+            agent = AgentProcess(analysis.model, config, session)
+            return agent.run()
+    finally:
+        if agent is not None:
+            agent.join()  # (the session is closed: its truth thread leaves Zenoh before the interpreter ends)
 
 
 def cmd_agent(args: argparse.Namespace) -> int:

@@ -72,6 +72,8 @@ def dropped_samples(agent_id: int, value: str) -> frozenset[tuple[int, int]]:
 #: takes every truth waiting, newest first, so that none a newer one superseded is worked on; a
 #: flood of garbage on the key fills it (a valid truth lost there is re-sent in lockstep).
 TRUTH_RING = 256
+#: How long the end of a run waits for the truth thread once the session is closed (s; it ends at once).
+JOIN_TIMEOUT_S = 5.0
 
 
 @dataclass(frozen=True)
@@ -112,6 +114,7 @@ class AgentProcess:
         #: set (under the lock) when :meth:`run` is over: the caller closes the session next, and a
         #: callback still in flight must not put on it ("session closed", printed by zenoh-python)
         self.closed = False
+        self.truth_thread: threading.Thread | None = None
 
     # ------------------------------------------------------------------ callbacks -> core -> outputs
 
@@ -247,7 +250,8 @@ class AgentProcess:
             s.declare_subscriber(keys.position(j), partial(on_position, slot))
         # the truth: a ring channel read by one thread of ours, newest first (docs/distributed.md, "The collapse")
         truths = s.declare_subscriber(keys.truth(i), zenoh.handlers.RingChannel(TRUTH_RING))
-        threading.Thread(target=self._read_truths, args=(truths,), name="truths", daemon=True).start()
+        self.truth_thread = threading.Thread(target=self._read_truths, args=(truths,), name="truths", daemon=True)
+        self.truth_thread.start()
         s.declare_subscriber(keys.control, lambda sample: self._feed(core.on_control, sample.payload.to_bytes()))
         s.declare_queryable(keys.position(i), self._on_query)
         watch_tokens(s, keys.alive_coordinator, self._on_coordinator)
@@ -269,6 +273,13 @@ class AgentProcess:
         if message:
             print(f"formation: error: {message}", file=sys.stderr)
         return code
+
+    def join(self, timeout: float = JOIN_TIMEOUT_S) -> None:
+        """Wait for the truth thread to end: call it once the session is closed (its ``recv`` then
+        fails and the thread returns). A thread still inside Zenoh when the interpreter finalises
+        is unwound by force, which aborts the process (SIGABRT, "FATAL: exception not rethrown")."""
+        if self.truth_thread is not None:
+            self.truth_thread.join(timeout)
 
     def _discover(self) -> None:
         """Ping every neighbour's queryable until it answers (a get right after a declaration can miss)."""

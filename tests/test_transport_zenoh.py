@@ -136,3 +136,31 @@ def test_agent_without_coordinator_exits_non_zero(tmp_path: Path) -> None:
                               capture_output=True, text=True, timeout=60, check=False)
     assert done.returncode == 4
     assert done.stderr == f"formation: error: agent 1: no coordinator for run '{run_id}' within 2 s\n"
+
+
+def test_an_agent_returns_only_once_its_truth_thread_has_ended(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                                               capsys: pytest.CaptureFixture[str]) -> None:
+    """In process (a real session on a real router): ``formation agent`` returns only after its
+    truth thread has ended. A thread still inside Zenoh while the interpreter finalises is unwound
+    by force and the process aborts: exit -6, "FATAL: exception not rethrown" (seen under 2 CPU
+    hogs, where the thread is slow to get the CPU once the session is closed). The thread is made
+    slow here (0.5 s after it leaves the channel): without the join it is still alive at the return."""
+    import threading
+
+    from agents.process import AgentProcess
+    from formation.cli import main
+
+    read = AgentProcess._read_truths
+
+    def slow(self: AgentProcess, subscriber: object) -> None:
+        read(self, subscriber)
+        time.sleep(0.5)
+
+    monkeypatch.setattr(AgentProcess, "_read_truths", slow)
+    spec = write_spec(tmp_path, "rectangle_2d", ticks=10)
+    with router() as endpoint:
+        code = main(["agent", str(spec), "--id", "1", "--connect", endpoint, "--run-id", new_run_id("join"),
+                     "--wait-coordinator", "0.3", "--no-record"])
+    assert code == 4
+    assert "no coordinator for run" in capsys.readouterr().err
+    assert [t.name for t in threading.enumerate() if t.name == "truths"] == []
