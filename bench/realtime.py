@@ -44,23 +44,12 @@ from typing import Any
 
 import record
 from formations import spec_file
-from lockstep import graph_file
+from lockstep import graph_file, int_list
 
 from coordinator.steal import cpu_time, stolen_since
 
 ROOT = Path(__file__).resolve().parent.parent
 DT = 0.01
-
-
-def int_list(parser: argparse.ArgumentParser, flag: str, text: str, low: int) -> list[int]:
-    """``text`` as comma-separated integers of at least ``low``; else a one-line error naming ``flag`` (exit 2)."""
-    try:
-        values = [int(x) for x in text.split(",")]
-    except ValueError:
-        values = []
-    if not values or min(values) < low:
-        parser.error(f"{flag}: expected comma-separated integers >= {low}, got {text!r}")
-    return values
 
 
 def spec_for(n: int, ticks: int, tmp: Path) -> Path:

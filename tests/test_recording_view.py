@@ -117,6 +117,25 @@ def test_native_viewer_without_a_display_fails_in_one_line(run_dir: Path) -> Non
     assert done.stderr.count("\n") == 1
 
 
+def view_web_once(run: Path) -> tuple[list[bytes], str]:
+    """``formation view RUN --web`` until it serves, then Ctrl-C: the viewer server's command line
+    (read while it runs) and the command's stderr."""
+    web, grpc = free_ports(2, within=PORT_RANGE)
+    proc = subprocess.Popen(formation("view", str(run), "--web", "--web-port", str(web), "--grpc-port", str(grpc)),
+                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert served_url(proc) == web_url(web, grpc)
+        (server,) = children_of(proc.pid)
+        args = Path(f"/proc/{server}/cmdline").read_bytes().split(b"\0")
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=20)  # (generous: the server stops in well under a second)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    return args, err
+
+
 def test_view_salvages_an_unfinished_recording_first(tmp_path: Path, run_dir: Path) -> None:
     """A recorder killed mid-run (a compose stack, pieces started by hand) leaves its file without
     Rerun's footer; ``formation view`` rewrites the readable prefix into a valid file before it
@@ -128,17 +147,7 @@ def test_view_salvages_an_unfinished_recording_first(tmp_path: Path, run_dir: Pa
     os.truncate(rrd, rrd.stat().st_size - 200)  # the footer and the end of the last message are gone
     with pytest.raises(RunError, match="Verification failed"):
         verify_recording(rrd)
-    web, grpc = free_ports(2, within=PORT_RANGE)
-    proc = subprocess.Popen(formation("view", str(run), "--web", "--web-port", str(web), "--grpc-port", str(grpc)),
-                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    try:
-        assert served_url(proc) == web_url(web, grpc)  # serving (after the salvage)
-        proc.send_signal(signal.SIGINT)
-        _, err = proc.communicate(timeout=20)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
+    _, err = view_web_once(run)  # serving (after the salvage), then Ctrl-C
     # simulate's summary has no recorder status: the file itself was checked
     assert f"formation view: the recording was not finished; kept what was written: {rrd}\n" in err
     verify_recording(rrd)  # valid now
@@ -154,20 +163,8 @@ def test_view_opens_every_segment_and_salvages_the_last(tmp_path: Path, run_dir:
     first, last = run / "recording.rrd", run / "recording.001.rrd"
     shutil.copyfile(first, last)  # (a valid segment: the same recording id)
     os.truncate(last, last.stat().st_size - 200)
-    web, grpc = free_ports(2, within=PORT_RANGE)
-    proc = subprocess.Popen(formation("view", str(run), "--web", "--web-port", str(web), "--grpc-port", str(grpc)),
-                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    try:
-        assert served_url(proc) == web_url(web, grpc)
-        (server,) = children_of(proc.pid)
-        args = Path(f"/proc/{server}/cmdline").read_bytes().split(b"\0")
-        assert args[1:4] == [b"--serve-web", bytes(first), bytes(last)]
-        proc.send_signal(signal.SIGINT)
-        _, err = proc.communicate(timeout=20)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
+    server_args, err = view_web_once(run)
+    assert server_args[1:4] == [b"--serve-web", bytes(first), bytes(last)]
     assert f"formation view: the recording was not finished; kept what was written: {last}\n" in err
     verify_recording(first)
     verify_recording(last)
