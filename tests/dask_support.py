@@ -16,8 +16,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from tests.distributed_support import alive, children, wait_gone
+from tests.worker_ports import worker_ports
 
-PORT_RANGE = (25400, 25599)
+PORT_RANGE = worker_ports(25400, 25599)
 DASK = str(Path(sys.executable).with_name("dask"))
 #: How long a cluster process may take to start or to register on a loaded 2-core machine (s):
 #: about a second each when idle; the margin is for the other test processes.

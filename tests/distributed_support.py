@@ -35,6 +35,7 @@ from formation.reference import Trajectory, simulate
 from recording.viewer import stop as stop_process
 from tests.conftest import spec_dict
 from tests.tomlwriter import dumps
+from tests.worker_ports import worker_ports
 from transport.processes import alive as alive  # (re-exported for the tests: one definition, in the project)
 from transport.processes import children as children
 from transport.processes import descendants as descendants
@@ -42,7 +43,7 @@ from transport.processes import free_port
 from transport.processes import process_state as process_state
 from transport.processes import wait_gone as wait_gone
 
-PORT_RANGE = (17400, 17999)
+PORT_RANGE = worker_ports(17400, 17999)
 
 
 def new_run_id(tag: str) -> str:

@@ -15,10 +15,11 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from tests.worker_ports import worker_ports
 from transport.processes import alive as alive  # (re-exported)
 from transport.processes import descendants
 
-PORT_RANGE = (27400, 27999)
+PORT_RANGE = worker_ports(27400, 27999)
 ROOT = Path(__file__).resolve().parent.parent
 
 

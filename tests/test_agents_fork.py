@@ -28,8 +28,9 @@ from tests.distributed_support import (
     wait_gone,
     write_spec,
 )
+from tests.worker_ports import worker_ports
 
-PORTS = (20000, 20399)  # this file's loopback range
+PORTS = worker_ports(20000, 20399)  # this file's loopback range
 #: Generous bounds for a loaded 2-core machine: they only stop a test that would hang.
 START_S = 60.0
 GONE_S = 15.0  # an agent told to stop leaves within a second or two; the parent SIGKILLs after 2 s

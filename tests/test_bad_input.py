@@ -33,10 +33,11 @@ import pytest
 from formation.cli import build_parser
 from tests.conftest import ROOT
 from tests.test_spec_errors import CASES, Doc
+from tests.worker_ports import worker_ports
 from transport.processes import free_port
 
 #: Loopback ports of this file (nothing listens there: the commands must not even try).
-PORTS = (24400, 24999)
+PORTS = worker_ports(24400, 24999)
 
 #: The arguments besides SPEC each command needs to get as far as the spec; ``{out}`` is a path in
 #: the test's temporary directory that must still not exist afterwards.

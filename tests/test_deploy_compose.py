@@ -44,14 +44,15 @@ import pytest
 import yaml
 
 from tests.recording_support import read_recording, verify
+from tests.worker_ports import worker_ports
 from transport.processes import free_port
 
 ROOT = Path(__file__).resolve().parents[1]
 FORMATION = Path(sys.executable).with_name("formation")
 SPEC = ROOT / "specs" / "rectangle_2d.toml"
 #: Loopback ports reserved for this file's tests (the secure profile's tests have their own).
-PORTS = range(23400, 23500)
-SECURE_PORTS = range(23500, 23600)
+PORTS = worker_ports(23400, 23499)
+SECURE_PORTS = worker_ports(23500, 23599)
 #: Docker's default stop grace period (s) before SIGKILL.
 STOP_GRACE_S = 10.0
 #: Summary fields that legitimately differ between two runs of the same lockstep spec.
@@ -65,11 +66,11 @@ RUN_SPECIFIC = {
 }
 
 
-def local_port(taken: set[int], ports: range | None = None) -> int:
-    """A port of ``ports`` (default :data:`PORTS`) nobody listens on, nor handed out before (``taken``)."""
+def local_port(taken: set[int], ports: tuple[int, int] | None = None) -> int:
+    """A port of ``ports`` (inclusive, default :data:`PORTS`) nobody listens on, nor handed out before (``taken``)."""
     ports = PORTS if ports is None else ports
     for _ in range(200):
-        port = free_port(within=(ports.start, ports.stop - 1))
+        port = free_port(within=ports)
         if port not in taken:
             taken.add(port)
             return port
@@ -426,7 +427,7 @@ class Stack:
 
     @classmethod
     def plan(cls, services: dict[str, Any], project: Path, containers: list[Container], taken: set[int],
-             ports: range | None = None) -> Stack:
+             ports: tuple[int, int] | None = None) -> Stack:
         """Every (service, container port) of an endpoint gets a free loopback port of ``ports``."""
         mapping: dict[tuple[str, int], int] = {}
         for name, svc in services.items():
@@ -508,7 +509,7 @@ class Stack:
 
 
 def compose_up(services: dict[str, Any], project: Path, containers: list[Container], taken: set[int],
-               timeout_s: float, ports: range | None = None,
+               timeout_s: float, ports: tuple[int, int] | None = None,
                while_running: Callable[[Stack], None] | None = None) -> int:
     """``docker compose up --abort-on-container-exit --exit-code-from coordinator``, by hand;
     ``while_running`` is called once every service has started."""

@@ -39,6 +39,9 @@ from tests.netns_support import Host, StarTestbed, ip, net_namespace
 
 ROOT = Path(__file__).resolve().parents[1]
 SPEC = ROOT / "specs" / "rectangle_2d.toml"
+# The test bed is built once per module under fixed names: one xdist worker runs all of this file.
+pytestmark = pytest.mark.xdist_group("netns")
+
 PREFIX = "fmtest"
 NS_ROUTER, NS_A, NS_B = f"{PREFIX}-r", f"{PREFIX}-a", f"{PREFIX}-b"
 ROUTER_IP = "10.231.0.1"

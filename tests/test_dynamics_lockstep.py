@@ -22,10 +22,11 @@ from tests.conftest import spec_dict
 from tests.distributed_support import formation, new_run_id, router, summary
 from tests.recording_support import read_recording
 from tests.tomlwriter import dumps
+from tests.worker_ports import worker_ports
 
 pytestmark = pytest.mark.slow
 
-PORTS = (19400, 19999)
+PORTS = worker_ports(19400, 19999)
 TICKS = 300
 
 

@@ -37,11 +37,12 @@ from tests.distributed_support import (
     watched_run,
     write_spec,
 )
+from tests.worker_ports import worker_ports
 from transport.processes import alive, descendants, wait_gone
 
 pytestmark = pytest.mark.slow
 
-PORTS = (22400, 22999)
+PORTS = worker_ports(22400, 22999)
 LONG = 20_000  # ticks: the run is always cut short
 
 

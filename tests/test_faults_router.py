@@ -30,11 +30,12 @@ from tests.distributed_support import (
     wait_gone,
     write_spec,
 )
+from tests.worker_ports import worker_ports
 from transport.liveliness import ROUTER_OUTAGE_GRACE_S
 
 pytestmark = pytest.mark.slow
 
-PORTS = (25400, 25999)
+PORTS = worker_ports(25400, 25999)
 
 
 def test_router_restart_during_a_lockstep_run_changes_nothing(tmp_path: Path) -> None:

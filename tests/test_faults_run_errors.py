@@ -38,11 +38,12 @@ from tests.distributed_support import (
     wait_checkpoint,
     write_spec,
 )
+from tests.worker_ports import worker_ports
 from transport.processes import free_port
 
 pytestmark = pytest.mark.slow
 
-PORTS = (25400, 25999)
+PORTS = worker_ports(25400, 25999)
 
 
 @pytest.mark.parametrize("mode", ["lockstep", "realtime"])

@@ -42,12 +42,13 @@ from tests.distributed_support import (
     trajectory,
     write_spec,
 )
+from tests.worker_ports import worker_ports
 from transport.keys import KeySpace
 from transport.session import client_options, open_session
 
 pytestmark = pytest.mark.slow
 
-PORTS = (22400, 22999)  # this file's loopback range
+PORTS = worker_ports(22400, 22999)  # this file's loopback range
 TICKS = 100_000  # far more than the test lets the run do: it is interrupted after the flood
 START_AT = 60  # tick at which the flood starts (history of tick 0 has expired by then)
 SETTLE_TICKS = 200  # ticks the run goes on after the flood before it is interrupted

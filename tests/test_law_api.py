@@ -16,9 +16,10 @@ from formation.errors import SpecError
 from formation.plugins import with_law
 from tests.conftest import ROOT, SPECS, spec_dict
 from tests.tomlwriter import dumps
+from tests.worker_ports import worker_ports
 from transport.processes import free_port
 
-PORTS = (25400, 25999)
+PORTS = worker_ports(25400, 25999)
 
 
 def test_import_formation_stays_cheap_and_agents_of_the_paper_load_no_scipy() -> None:

@@ -18,11 +18,12 @@ import pytest
 from tests.conftest import spec_dict
 from tests.distributed_support import formation, new_run_id, reference, router, summary, trajectory
 from tests.tomlwriter import dumps
+from tests.worker_ports import worker_ports
 from transport.processes import free_port
 
 pytestmark = pytest.mark.slow
 
-PORTS = (25400, 25999)
+PORTS = worker_ports(25400, 25999)
 
 
 def law_spec(tmp: Path, name: str, base: str, law: str, ticks: int, **sections: Any) -> Path:

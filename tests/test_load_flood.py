@@ -34,13 +34,14 @@ from formation.analysis import analyse
 from formation.plugins import load_spec
 from tests.distributed_support import formation, new_run_id, stop, summary, wait_checkpoint
 from tests.tomlwriter import dumps
+from tests.worker_ports import worker_ports
 from transport.flood import Flood, FloodReport
 from transport.keys import KeySpace
 from transport.processes import free_port
 
 pytestmark = pytest.mark.slow
 
-PORTS = (19000, 19399)  # this file's loopback range
+PORTS = worker_ports(19000, 19399)  # this file's loopback range
 TICKS = 800  # the open run: 8 s of real time at dt = 0.01
 SECURE_TICKS = 500  # the secure run (5 s; nothing gets in, so nothing slows it)
 FLOOD_TICKS = 150  # the open run's flood ends at the first checkpoint with this many ticks (about 2 s in)

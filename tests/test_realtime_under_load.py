@@ -29,11 +29,12 @@ from formation.analysis import analyse
 from formation.plugins import load_spec
 from tests.distributed_support import formation, new_run_id, stop, summary
 from tests.tomlwriter import dumps
+from tests.worker_ports import worker_ports
 from transport.processes import free_port
 
 pytestmark = pytest.mark.slow
 
-PORTS = (18400, 18599)  # this file's loopback range
+PORTS = worker_ports(18400, 18599)  # this file's loopback range
 DT = 0.01  # s
 TICKS = 1000  # 10 s of real time
 TOLERANCE = 1e-3  # m

@@ -17,8 +17,9 @@ from typing import Any
 
 from coordinator.launcher import PROCESS_TICK_CPU_S, overload_warning
 from tests.distributed_support import formation, new_run_id, router, summary, write_spec
+from tests.worker_ports import worker_ports
 
-PORTS = (20400, 20799)  # this file's loopback range
+PORTS = worker_ports(20400, 20799)  # this file's loopback range
 DT_OVERLOADED = 1e-4  # s
 TICKS = 1000
 

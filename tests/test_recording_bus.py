@@ -28,13 +28,14 @@ from recording.commands import RECORDER_NICE
 from recording.recorder import Ledger, RunRecorder
 from tests.distributed_support import formation, new_run_id, start_router, stop, write_spec
 from tests.recording_support import read_recording, verify
+from tests.worker_ports import worker_ports
 from transport.keys import KeySpace
 from transport.processes import free_port
 from transport.session import client_options, open_session
 
 pytestmark = pytest.mark.slow
 
-PORTS = (26400, 26999)
+PORTS = worker_ports(26400, 26999)
 
 
 def pieces(spec: Path, out: Path, endpoint: str, run_id: str) -> tuple[subprocess.Popen[str], ...]:

@@ -26,8 +26,9 @@ import pytest
 
 from formation.plugins import load_spec
 from tests.distributed_support import formation, reference, router, stop, write_spec
+from tests.worker_ports import worker_ports
 
-PORTS = (26400, 26599)
+PORTS = worker_ports(26400, 26599)
 TICKS = 150
 #: Generous bound (s) on waiting for processes on a loaded 2-core machine; the waits end on events.
 WAIT_S = 60.0

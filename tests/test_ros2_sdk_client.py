@@ -21,8 +21,9 @@ import numpy as np
 
 from tests.distributed_support import formation, router, stop, write_spec
 from tests.test_ros2_bridge import WAIT_S, RosListener
+from tests.worker_ports import worker_ports
 
-PORTS = (26400, 26599)
+PORTS = worker_ports(26400, 26599)
 TICKS = 100
 SEPARATOR = "=" * 80 + "\nMSG: "
 

@@ -25,11 +25,12 @@ import pytest
 import zenoh
 
 from formation.errors import UsageError
+from tests.worker_ports import worker_ports
 from transport import security
 from transport.keys import KeySpace
 from transport.processes import free_port
 
-PORTS = (22400, 22999)
+PORTS = worker_ports(22400, 22999)
 #: The rectangle's neighbour sets (edges 1-2, 1-3, 1-4, 2-3, 3-4).
 NEIGHBOURS = {1: (2, 3, 4), 2: (1, 3), 3: (1, 2, 4), 4: (1, 3)}
 #: How long to wait for a declaration or a message that must arrive. It takes milliseconds through

@@ -34,12 +34,13 @@ from tests.distributed_support import (
     write_spec,
 )
 from tests.security_support import attack
+from tests.worker_ports import worker_ports
 from transport.keys import KeySpace
 from transport.processes import children, free_port, wait_gone
 
 pytestmark = pytest.mark.slow
 
-PORTS = (22400, 22999)
+PORTS = worker_ports(22400, 22999)
 TICKS = 900
 
 

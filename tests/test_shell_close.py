@@ -22,11 +22,12 @@ from formation.plugins import load_spec
 from protocol.coordinator import ControlOut, EventOut, TruthOut, WorldOut
 from tests import wire_support as wire
 from tests.distributed_support import new_run_id, router
+from tests.worker_ports import worker_ports
 from transport.keys import KeySpace
 from transport.session import client_options, open_session
 
 SPEC = Path(__file__).resolve().parents[1] / "specs" / "rectangle_2d.toml"
-PORTS = (24000, 24399)  # this file's loopback range
+PORTS = worker_ports(24000, 24399)  # this file's loopback range
 
 
 @dataclass(frozen=True)

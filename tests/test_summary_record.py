@@ -20,6 +20,7 @@ import pytest
 import formation
 from formation.summary import check, schema_text
 from tests.conftest import ROOT, SPECS, spec_dict
+from tests.worker_ports import worker_ports
 from transport.processes import free_port
 
 
@@ -56,7 +57,7 @@ def test_a_real_time_summary_is_valid_and_a_fraction_above_one_is_not(write_spec
     doc["run"].update(duration=0.5, mode="realtime")
     out = tmp_path / "out"
     done = subprocess.run([sys.executable, "-m", "formation", "run", str(write_spec(doc)), "--out", str(out),
-                           "--no-record", "--quiet", "--port", str(free_port(within=(25400, 25999)))],
+                           "--no-record", "--quiet", "--port", str(free_port(within=worker_ports(25400, 25999)))],
                           capture_output=True, text=True, timeout=120)  # (generous: 6 processes, a loaded machine)
     assert done.returncode == 0, done.stderr
     summary = json.loads((out / "summary.json").read_text())
