@@ -13,10 +13,12 @@ if sys.version_info < (3, 11):
     sys.exit(f"install.sh: Python >= 3.11 is needed, {sys.version.split()[0]} found (set PYTHON=python3.11)")
 PY
 [ -x .venv/bin/python ] || "$PYTHON" -m venv .venv
-# uv installs the dependencies in parallel and does not byte-compile them: a fresh install takes
-# about 15 s instead of about 55 s with pip. Where uv cannot be had or fails, pip does the same.
+# uv installs the dependencies in parallel: a fresh install takes about 15 s instead of about 55 s
+# with pip. Where uv cannot be had or fails, pip does the same. Both byte-compile what they install
+# (uv only when asked): where PYTHONDONTWRITEBYTECODE is set, as on CI images, nothing else would,
+# and every process would compile numpy, scipy, zenoh and rerun again (about 0.5 s each).
 if .venv/bin/python -m pip install --quiet "uv>=0.5,<1" \
-    && .venv/bin/uv pip install --quiet --python .venv/bin/python -e ".[dev]"; then
+    && .venv/bin/uv pip install --quiet --compile-bytecode --python .venv/bin/python -e ".[dev]"; then
   :
 else
   echo "install.sh: uv is not available; installing with pip" >&2
@@ -37,7 +39,7 @@ if [ "${1:-}" = "--browser" ]; then
     apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq "${missing[@]}" >/dev/null \
       || { echo "install.sh: --browser: apt-get could not install ${missing[*]}" >&2; exit 1; }
   fi
-  .venv/bin/uv pip install --quiet --python .venv/bin/python playwright 2>/dev/null \
+  .venv/bin/uv pip install --quiet --compile-bytecode --python .venv/bin/python playwright 2>/dev/null \
     || .venv/bin/python -m pip install --quiet playwright
   .venv/bin/python -c "import playwright.sync_api" \
     || { echo "install.sh: --browser: the playwright package does not import" >&2; exit 1; }
