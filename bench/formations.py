@@ -59,7 +59,7 @@ def ring_spec(n: int, ticks: int, dt: float = 0.01, jitter: float = 0.1, seed: i
 
     Rigid with full rank 2n - 3 (three redundant edges), but soft: its slowest non-trivial mode
     bends the whole ring, so the smallest non-zero singular value of the rigidity matrix falls like
-    1/n^2."""
+    1/n^3 at a fixed spacing (docs/theory.md)."""
     if n < 5:
         raise ValueError(f"ring: expected at least 5 agents (each senses i +- 1 and i +- 2), got {n}")
     rng = np.random.default_rng(seed)

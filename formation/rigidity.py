@@ -194,11 +194,14 @@ class SingularExtremes:
 def singular_extremes(positions: FloatArray, edges: IntArray, few: int) -> SingularExtremes:
     """The largest and the ``few`` smallest singular values of ``R(positions)`` (m).
 
-    Dense SVD up to :data:`DENSE_MAX_UNKNOWNS` unknowns; above, eigenvalues of the sparse
-    symmetric ``[[0, R], [R^T, 0]]`` (its spectrum is ``+-s_i`` and zeros) by banded bisection
-    (:func:`formation.spectra.selected_eigenvalues`): accurate to rounding times the largest, as
+    Dense SVD up to :data:`DENSE_MAX_UNKNOWNS` unknowns. Above, ``R`` is reordered to a band and
+    reduced to a bidiagonal by orthogonal transformations, whose singular values are picked by
+    bisection (:func:`formation.spectra.bidiagonal`): accurate to rounding times the largest, as
     an SVD (the eigenvalues of ``R^T R`` resolve only ``sqrt(eps)`` of it, too coarse for a
-    1000-agent ring whose softest mode is ``1e-7`` of the largest).
+    1000-agent ring whose softest mode is ``1e-7`` of the largest). Where that reduction is not
+    to be had, eigenvalues of the sparse symmetric ``[[0, R], [R^T, 0]]`` (its spectrum is
+    ``+-s_i`` and zeros) by banded bisection (:func:`formation.spectra.selected_eigenvalues`),
+    as accurate and about five times slower.
     """
     n, d = positions.shape
     m = edges.shape[0]
@@ -208,12 +211,17 @@ def singular_extremes(positions: FloatArray, edges: IntArray, few: int) -> Singu
         return SingularExtremes(float(s[0]) if s.size else 0.0, np.asarray(s[::-1][:few], dtype=np.float64), count)
     from scipy.sparse import bmat, csr_matrix
 
-    from formation.spectra import selected_eigenvalues
+    from formation.spectra import bidiagonal, bidiagonal_singular_values, selected_eigenvalues
 
     z = edge_vectors(positions, edges)
     rows = np.repeat(np.arange(m), 2 * d)
     cols = (edges[:, :, None] * d + np.arange(d)).reshape(-1)
     R = csr_matrix((np.concatenate([-z, z], axis=1).reshape(-1), (rows, cols)), shape=(m, n * d))
+    reduced = bidiagonal(R)
+    if reduced is not None:
+        small = bidiagonal_singular_values(*reduced, 0, few - 1)
+        top = bidiagonal_singular_values(*reduced, count - 1, count - 1)
+        return SingularExtremes(float(top[-1]), small, count)
     A = bmat([[None, R], [R.T, None]], format="csr")
     K = m + n * d
     first = K - count  # the non-negative half: s_count, ..., s_1
@@ -286,18 +294,27 @@ def constraint_residual(
 class _NormalEquations:
     """``J`` from its entries (``rows``, ``cols``; ``shape``), and the damped normal-equation
     solve of a Levenberg-Marquardt step: dense (numpy) up to :data:`DENSE_MAX_UNKNOWNS`
-    unknowns, sparse (scipy's SuperLU) above."""
+    unknowns; above, ``J^T J`` accumulated straight into banded storage (the unknowns in a
+    reverse Cuthill-McKee order) and solved by banded Cholesky (LAPACK ``pbsv``), ``O(N b^2)`` a
+    step for bandwidth ``b``; scipy's SuperLU where the band stays wide or Cholesky fails.
+
+    ``jacobian`` returns an opaque ``J``; ``normal`` gives ``(J^T J, J^T r)`` in the solver's own
+    form and order, which only ``solve`` reads; ``solve`` returns the step in the unknowns' order.
+    """
 
     def __init__(self, rows: IntArray, cols: IntArray, shape: tuple[int, int]) -> None:
         self.rows, self.cols, self.shape = rows, cols, shape
         self.dense = shape[1] <= DENSE_MAX_UNKNOWNS
+        self.band = None if self.dense else _GramBand.of(rows, cols, shape)
 
     def jacobian(self, values: FloatArray) -> Any:
-        """``J`` (shape) with ``values`` at (rows, cols): an array, or a scipy CSR matrix."""
+        """``J`` (shape) with ``values`` at (rows, cols): an array, the values (banded), or a CSR matrix."""
         if self.dense:
             J = np.zeros(self.shape)
             J[self.rows, self.cols] = values  # (each entry is set once: no duplicates)
             return J
+        if self.band is not None:
+            return values
         from scipy.sparse import csr_matrix
 
         return csr_matrix((values, (self.rows, self.cols)), shape=self.shape)
@@ -306,6 +323,8 @@ class _NormalEquations:
         """``(J^T J, J^T r)``."""
         if self.dense:
             return J.T @ J, J.T @ r
+        if self.band is not None:
+            return self.band.gram(J), self.band.transpose_times(J, r)
         return (J.T @ J).tocsc(), J.T @ r
 
     def solve(self, A: Any, mu: float, rhs: FloatArray) -> FloatArray:
@@ -314,11 +333,102 @@ class _NormalEquations:
             M = A + mu * np.diag(np.diagonal(A) + 1.0)
             step: FloatArray = np.linalg.solve(M, rhs)
             return step
+        if self.band is not None:
+            banded = self.band.solve(A, mu, rhs)
+            if banded is not None:
+                return banded
+            A = self.band.sparse(A)
+            rhs = self.band.unpermuted(rhs)
         from scipy.sparse import diags, identity
         from scipy.sparse.linalg import spsolve
 
         out: FloatArray = spsolve(A + mu * diags(A.diagonal(), format="csc") + mu * identity(A.shape[0],
                                                                                              format="csc"), rhs)
+        return out
+
+
+@dataclass(frozen=True)
+class _GramBand:
+    """``J^T J`` of a ``J`` (m, N) of fixed sparsity in lower banded storage (b + 1, N), the
+    unknowns renumbered by reverse Cuthill-McKee: every pair of entries in one row of ``J``
+    adds its product at one place of the band (``flat``), so forming it is one ``bincount``."""
+
+    order: IntArray  # (N,) the unknowns in band order
+    at: IntArray  # (N,) the band position of each unknown (``order`` inverted)
+    first: IntArray  # (P,) the entries of J whose products make the band ...
+    second: IntArray  # (P,) ... (pairs in one row, the first's unknown not before the second's)
+    flat: IntArray  # (P,) where each product is added, in the band flattened (b + 1, N)
+    cols: IntArray  # (nnz,) the band position of each entry's unknown
+    rows: IntArray  # (nnz,) each entry's row of J
+    width: int  # b + 1
+
+    @staticmethod
+    def of(rows: IntArray, cols: IntArray, shape: tuple[int, int]) -> _GramBand | None:
+        """The band of ``J^T J`` for entries at (rows, cols), or None if it is wider than
+        :data:`formation.spectra.BANDED_MAX_FRACTION` of N."""
+        from scipy.sparse import csr_matrix
+        from scipy.sparse.csgraph import reverse_cuthill_mckee
+
+        from formation.spectra import BANDED_MAX_FRACTION
+
+        N = shape[1]
+        pattern = csr_matrix((np.ones(rows.size), (rows, cols)), shape=shape)
+        order = np.asarray(reverse_cuthill_mckee((pattern.T @ pattern).tocsr(), symmetric_mode=True), dtype=np.int64)
+        at = np.empty(N, dtype=np.int64)
+        at[order] = np.arange(N)
+        by_row = np.argsort(rows, kind="stable")
+        counts = np.bincount(rows, minlength=shape[0])
+        starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+        per = counts[rows[by_row]]  # for each entry (in row order), its row's number of entries
+        first = np.repeat(by_row, per)
+        offset = np.arange(first.size) - np.repeat(np.cumsum(per) - per, per)
+        second = by_row[np.repeat(starts[rows[by_row]], per) + offset]
+        i, j = at[cols[first]], at[cols[second]]
+        keep = i >= j
+        first, second, i, j = first[keep], second[keep], i[keep], j[keep]
+        b = int((i - j).max(initial=0))
+        if b > BANDED_MAX_FRACTION * N:
+            return None
+        return _GramBand(order, at, first.astype(np.int64), second.astype(np.int64), (i - j) * N + j,
+                         at[cols], rows.astype(np.int64), b + 1)
+
+    def gram(self, values: FloatArray) -> FloatArray:
+        """``J^T J`` (lower banded, (b + 1, N)) for J's entry ``values``."""
+        N = self.at.size
+        band = np.bincount(self.flat, weights=values[self.first] * values[self.second], minlength=self.width * N)
+        return np.asarray(band, dtype=np.float64).reshape(self.width, N)
+
+    def transpose_times(self, values: FloatArray, r: FloatArray) -> FloatArray:
+        """``J^T r`` (N,), in band order."""
+        out = np.bincount(self.cols, weights=values * r[self.rows], minlength=self.at.size)
+        return np.asarray(out, dtype=np.float64)
+
+    def solve(self, band: FloatArray, mu: float, rhs: FloatArray) -> FloatArray | None:
+        """``(A + mu diag(A) + mu I)^-1 rhs`` for ``A`` = ``band`` and ``rhs`` in band order, the
+        result in the unknowns' order; None if Cholesky finds the matrix not positive definite."""
+        from scipy.linalg import LinAlgError, solveh_banded
+
+        damped = band.copy()
+        damped[0] += mu * (band[0] + 1.0)
+        try:
+            x = solveh_banded(damped, rhs, lower=True, check_finite=False)
+        except LinAlgError:
+            return None
+        out: FloatArray = x[self.at]
+        return out
+
+    def sparse(self, band: FloatArray) -> Any:
+        """``band`` as a symmetric CSC matrix in the unknowns' order."""
+        from scipy.sparse import diags
+
+        N = self.at.size
+        lower = diags([band[k, : N - k] for k in range(self.width)], [-k for k in range(self.width)], shape=(N, N))
+        full = (lower + lower.T - diags(band[0])).tocsc()
+        return full[self.at][:, self.at].tocsc()
+
+    def unpermuted(self, vector: FloatArray) -> FloatArray:
+        """A vector in band order, in the unknowns' order."""
+        out: FloatArray = vector[self.at]
         return out
 
 

@@ -15,6 +15,7 @@ in degrees.
 
 from __future__ import annotations
 
+import functools
 import math
 import tomllib
 from collections.abc import Mapping, Sequence
@@ -179,12 +180,13 @@ class FormationSpec:
         """Ids of the agents that appear in an orientation constraint."""
         return frozenset(i for o in self.orientation for i in o.agents)
 
+    @functools.cached_property
+    def _agents_by_id(self) -> dict[int, AgentSpec]:
+        return {a.id: a for a in self.agents}
+
     def agent(self, agent_id: int) -> AgentSpec:
         """The agent with id ``agent_id``; :class:`KeyError` if there is none."""
-        for a in self.agents:
-            if a.id == agent_id:
-                return a
-        raise KeyError(agent_id)
+        return self._agents_by_id[agent_id]
 
     def with_overrides(self, **sections: Any) -> FormationSpec:
         """A copy with whole sections replaced, e.g. ``noise=NoiseSpec(0.1)``. Pure data: the copy

@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from formation import rigidity, spectra
 from formation.rigidity import (
     edge_vectors,
     infinitesimal_rank,
@@ -23,7 +24,7 @@ from formation.rigidity import (
     rigidity_matrix,
     singular_extremes,
 )
-from formation.spectra import selected_eigenvalues, symmetric_eigenvalues
+from formation.spectra import bidiagonal, bidiagonal_singular_values, selected_eigenvalues, symmetric_eigenvalues
 from tests.tomlwriter import dumps
 
 
@@ -92,6 +93,71 @@ def test_singular_extremes_of_a_large_ring_equal_the_svd() -> None:
     # rounding times the largest, as an SVD: the softest modes are resolved to ~1e-14
     assert np.allclose(ext.smallest, s[::-1][:6], atol=1e-12)
     assert ext.smallest[3] > 1e-6  # rigid: three trivial zeros, then the soft mode
+
+
+@pytest.mark.parametrize(("m", "n"), [(700, 640), (640, 700), (650, 650)])
+def test_the_band_bidiagonal_has_the_singular_values_of_the_svd(m: int, n: int) -> None:
+    from scipy.sparse import csr_matrix
+
+    rng = np.random.default_rng(m + n)
+    dense = np.zeros((m, n))
+    for k in range(-3, 5):  # a band of 8 diagonals, hidden by permuting rows and columns
+        i = np.arange(max(0, -k), min(m, n - k))
+        dense[i, i + k] = rng.standard_normal(i.size)
+    dense = dense[rng.permutation(m)][:, rng.permutation(n)]
+    reduced = bidiagonal(csr_matrix(dense))
+    assert reduced is not None
+    k = min(m, n)
+    assert reduced[0].shape == (k,)
+    assert reduced[1].shape == (k - 1,)
+    s = np.linalg.svd(dense, compute_uv=False)[::-1]
+    assert np.allclose(bidiagonal_singular_values(*reduced, 0, k - 1), s, rtol=0.0, atol=1e-12 * s[-1])
+    assert np.allclose(bidiagonal_singular_values(*reduced, 2, 4), s[2:5], rtol=0.0, atol=1e-12 * s[-1])
+
+
+def test_without_the_band_reduction_the_augmented_path_gives_the_same_extremes(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    exact, edges, _ = ring(320)
+    banded = singular_extremes(exact, edges, 6)
+    monkeypatch.setattr(spectra, "_dgbbrd", lambda: None)  # as where scipy does not export dgbbrd
+    augmented = singular_extremes(exact, edges, 6)
+    assert augmented.largest == pytest.approx(banded.largest, rel=1e-12)
+    assert np.allclose(augmented.smallest, banded.smallest, rtol=0.0, atol=1e-12 * banded.largest)
+
+
+def test_the_banded_normal_equations_equal_the_dense_ones() -> None:
+    exact, edges, start = ring(400)  # 800 unknowns: the banded Levenberg-Marquardt step
+    m, n = edges.shape[0], exact.shape[0]
+    rows = np.repeat(np.arange(m), 4)
+    cols = (edges[:, :, None] * 2 + np.arange(2)).reshape(-1)
+    eq = rigidity._NormalEquations(rows, cols, (m, 2 * n))
+    assert eq.band is not None
+    z = edge_vectors(start, edges)
+    values = np.concatenate([-z, z], axis=1).reshape(-1)
+    J = np.zeros((m, 2 * n))
+    J[rows, cols] = values
+    r = np.random.default_rng(1).standard_normal((m,))
+    A, g = eq.normal(eq.jacobian(values), r)
+    assert np.allclose(eq.band.sparse(A).toarray(), J.T @ J, rtol=0.0, atol=1e-12)
+    assert np.allclose(eq.band.unpermuted(g), J.T @ r, rtol=0.0, atol=1e-12)
+    mu = 1e-3
+    expected = np.linalg.solve(J.T @ J + mu * np.diag(np.diagonal(J.T @ J) + 1.0), -(J.T @ r))
+    assert np.allclose(eq.solve(A, mu, -g), expected, rtol=1e-9, atol=1e-12)
+
+
+@pytest.mark.parametrize("jitter", [0.001, 0.02])  # realised; stalled on its soft modes (the 1000-ring's case)
+def test_a_large_ring_is_realised_alike_with_banded_and_sparse_steps(monkeypatch: pytest.MonkeyPatch,
+                                                                    jitter: float) -> None:
+    exact, edges, start = ring(400, jitter=jitter)
+    dist = np.linalg.norm(edge_vectors(exact, edges), axis=1)
+    none_e, none_v = np.zeros((0, 2), int), np.zeros((0, 2))
+    banded = realise(start, edges, dist, none_e, none_v, np.random.default_rng(0))
+    monkeypatch.setattr(rigidity._GramBand, "of", staticmethod(lambda *_: None))  # SuperLU steps
+    sparse = realise(start, edges, dist, none_e, none_v, np.random.default_rng(0))
+    if jitter < 0.01:
+        assert banded.residual < 1e-9 * dist.max()
+    assert banded.residual == pytest.approx(sparse.residual, rel=1e-6, abs=1e-11)
+    assert np.allclose(banded.positions, sparse.positions, rtol=0.0, atol=1e-7)
 
 
 def test_a_soft_ring_is_realised_from_its_perturbed_positions_without_forty_restarts() -> None:
