@@ -196,6 +196,13 @@ def core_1000(rounds: int, work: Path) -> dict[str, Any]:
     return {"times_s": out, "facts": facts}
 
 
+def part_provenance(part: dict[str, Any]) -> list[str]:
+    """The line naming where and when a part was measured, when it was not in the document's own
+    run (``--only`` measures one part again and keeps the others)."""
+    measured = part.get("measured")
+    return [record.provenance(measured), ""] if measured else []
+
+
 def markdown(doc: dict[str, Any]) -> str:
     r = doc["results"]
     lines = ["## Batched sweeps and 1000 agents (`bench/batched_sweep.py`)", ""]
@@ -215,12 +222,14 @@ def markdown(doc: dict[str, Any]) -> str:
                          f"{record.spread(paired, '{:.1f}')}x; results.csv byte-identical: "
                          f"{'yes' if s['identical_results'] else 'NO'}.")
             lines.append("")
+        lines += part_provenance(s)
     b = r.get("sweep_10k")
     if b:
         cpu = f", CPU time (all processes) {record.spread(b['cpu_s'])} s" if b.get("cpu_s") else ""
         lines += [f"10 000 runs of the rectangle (60 s each), batched, 2 workers: wall time "
                   f"{record.spread(b['times_s'])} s{cpu}, peak summed RSS "
                   f"{record.spread(b['peak_rss_gib'], '{:.2f}')} GiB.", ""]
+        lines += part_provenance(b)
     c = r.get("core_1000")
     if c:
         t = c["times_s"]
@@ -240,6 +249,7 @@ def markdown(doc: dict[str, Any]) -> str:
                              f"singular value {f['smallest_singular_value']:.3g}, predicted rate "
                              f"{f['predicted_rate']:.3g} 1/s")
         lines.append("")
+        lines += part_provenance(c)
     return "\n".join(lines)
 
 
@@ -269,8 +279,15 @@ def main() -> int:
             results["sweep_10k"] = sweep_10k(args.big_rounds, work)
     if args.note:
         results["note"] = args.note
-    if args.only is not None and args.json.exists():  # one part again: keep the others
-        kept = json.loads(args.json.read_text()).get("results", {})
+    if args.only is not None and args.json.exists():  # one part again: keep the others, with their provenance
+        earlier = json.loads(args.json.read_text())
+        kept = earlier.get("results", {})
+        for part in kept.values():
+            if isinstance(part, dict):
+                part.setdefault("measured", {"machine": earlier["machine"], "command": earlier["command"]})
+        for part in results.values():
+            part["measured"] = {"machine": record.machine(),
+                                "command": " ".join(["python", "bench/batched_sweep.py", *sys.argv[1:]])}
         results = {**kept, **results}
     path = record.write(args.json, "batched_sweep", results)
     print(markdown(json.loads(path.read_text())))
