@@ -198,7 +198,7 @@ def singular_extremes(positions: FloatArray, edges: IntArray, few: int) -> Singu
     reduced to a bidiagonal by orthogonal transformations, whose singular values are picked by
     bisection (:func:`formation.spectra.bidiagonal`): accurate to rounding times the largest, as
     an SVD (the eigenvalues of ``R^T R`` resolve only ``sqrt(eps)`` of it, too coarse for a
-    1000-agent ring whose softest mode is ``1e-7`` of the largest). Where that reduction is not
+    1000-agent ring whose softest mode is ``4e-8`` of the largest). Where that reduction is not
     to be had, eigenvalues of the sparse symmetric ``[[0, R], [R^T, 0]]`` (its spectrum is
     ``+-s_i`` and zeros) by banded bisection (:func:`formation.spectra.selected_eigenvalues`),
     as accurate and about five times slower.

@@ -85,7 +85,6 @@ def selected_eigenvalues(A: Any, low: int, high: int) -> FloatArray:
     return out
 
 
-
 @functools.cache
 def _dgbbrd() -> Callable[..., None] | None:
     """LAPACK ``dgbbrd`` (general band matrix to bidiagonal form) from scipy's own LAPACK, or None.
