@@ -220,7 +220,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     from coordinator.launcher import Launcher, check_port, new_run_id, spawn_live_viewer
     from formation.analysis import load_checked_spec
     from formation.outputs import prepare_out_dir
-    from transport.processes import listening
+    from transport.processes import listening, router_ports
     from transport.security import run_neighbours
     from transport.session import check_endpoint, check_lease
 
@@ -228,6 +228,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     if args.connect:
         check_endpoint(args.connect, "--connect")
     check_port(args.port)
+    router_ports()  # (FORMATION_ROUTER_PORTS, where set, is checked before anything starts)
     check_lease(args.lease_ms)
     _positive(args.wait_agents, "--wait-agents")
     tls = _run_tls(args)

@@ -20,6 +20,8 @@ import pytest
 from formation.cli import main
 from formation.summary import check as check_summary
 from tests.tomlwriter import dumps
+from tests.worker_ports import worker_ports
+from transport.processes import ROUTER_PORTS, ROUTER_PORTS_ENV
 
 ROOT = Path(__file__).resolve().parent.parent
 SPECS = ROOT / "specs"
@@ -29,6 +31,10 @@ SPECS = ROOT / "specs"
 # interrupted. A handler (unlike SIG_IGN) is reset to the default in every child at exec.
 if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
     signal.signal(signal.SIGINT, signal.default_int_handler)
+
+# The runs a worker starts without --port draw their routers' ports from the worker's own slice of
+# the default range (children inherit the environment), as the tests' own ports do.
+os.environ.setdefault(ROUTER_PORTS_ENV, "{}-{}".format(*worker_ports(*ROUTER_PORTS)))
 
 
 @pytest.fixture(autouse=True)

@@ -167,6 +167,7 @@ def test_default_router_port_range_and_its_fallback(monkeypatch: pytest.MonkeyPa
     range covers it, a port the kernel picks (the only choice that cannot be raced there)."""
     from transport import processes
 
+    monkeypatch.delenv(processes.ROUTER_PORTS_ENV, raising=False)  # (the suite sets it per worker)
     assert processes.ROUTER_PORTS == (28000, 32767)
     monkeypatch.setattr(processes, "ephemeral_ports", lambda: (32768, 60999))  # Linux's default
     assert all(28000 <= processes.router_port() <= 32767 for _ in range(20))
@@ -174,6 +175,39 @@ def test_default_router_port_range_and_its_fallback(monkeypatch: pytest.MonkeyPa
     picked = [processes.router_port() for _ in range(20)]
     assert all(1024 <= p <= 65535 for p in picked)
     assert any(not 28000 <= p <= 32767 for p in picked)  # the kernel's choice, not the range
+
+
+def test_the_router_port_range_from_the_environment(monkeypatch: pytest.MonkeyPatch) -> None:
+    from transport import processes
+
+    monkeypatch.setattr(processes, "ephemeral_ports", lambda: (32768, 60999))
+    monkeypatch.setenv(processes.ROUTER_PORTS_ENV, "29000-29009")
+    assert processes.router_ports() == (29000, 29009)
+    assert all(29000 <= processes.router_port() <= 29009 for _ in range(20))
+
+
+@pytest.mark.parametrize("value", ["29000", "a-b", "29010-29000", "0-10", "1-70000"])
+def test_a_bad_router_port_range_names_the_variable_and_what_it_expects(monkeypatch: pytest.MonkeyPatch,
+                                                                        value: str) -> None:
+    from formation.errors import UsageError
+    from transport import processes
+
+    monkeypatch.setenv(processes.ROUTER_PORTS_ENV, value)
+    with pytest.raises(UsageError) as err:
+        processes.router_ports()
+    assert str(err.value) == (f"FORMATION_ROUTER_PORTS: expected LOW-HIGH with 1 <= LOW <= HIGH <= 65535, "
+                              f"got {value!r}")
+
+
+def test_a_bad_router_port_range_stops_formation_run_before_any_process(tmp_path: Path) -> None:
+    spec = write_spec(tmp_path, "rectangle_2d", ticks=10)
+    env = {**os.environ, "FORMATION_ROUTER_PORTS": "29010-29000"}
+    done = subprocess.run(formation("run", str(spec), "--out", str(tmp_path / "out"), "--no-record", "--quiet"),
+                          capture_output=True, text=True, timeout=60, env=env)
+    assert done.returncode == 2, done.stderr
+    assert done.stderr.strip().splitlines() == [
+        "formation: error: FORMATION_ROUTER_PORTS: expected LOW-HIGH with 1 <= LOW <= HIGH <= 65535, got '29010-29000'"]
+    assert not (tmp_path / "out").exists()
 
 
 def test_taken_port_for_the_own_router_is_a_one_line_error_before_any_process(tmp_path: Path) -> None:

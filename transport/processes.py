@@ -6,14 +6,14 @@ Every package that starts a process or picks a port uses this module (and only t
   a range, they draw from it but never from the kernel's ephemeral range
   (:func:`ephemeral_ports`): a port there can be handed to any outgoing connection (a client
   retrying its router) between the moment it is found free and the moment a router binds it.
-* :func:`router_port`: the port of a run's own router (:data:`ROUTER_PORTS`, registered ports
-  below Linux's default ephemeral range).
+* :func:`router_port`: the port of a run's own router (:func:`router_ports`: registered ports
+  below Linux's default ephemeral range, or the range ``FORMATION_ROUTER_PORTS`` names).
 * :func:`listening`: whether a router could not listen on a port.
 * :func:`die_with_parent`: the ``preexec_fn`` of a child that must not outlive its parent.
 * :class:`ForkedChildren`: children forked from a pre-imported parent (a *zygote*, which must
   hold no Zenoh session and no threads of its own), each running one function, none outliving it.
 
-Standard library only.
+Standard library only (and the core's errors).
 """
 
 from __future__ import annotations
@@ -31,9 +31,14 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from formation.errors import UsageError
+
 #: The range a local run's router port is drawn from (``--port`` unset): registered ports, below
 #: Linux's default ephemeral range (32768-60999), which the kernel hands to outgoing connections.
 ROUTER_PORTS = (28000, 32767)
+#: The environment variable that replaces :data:`ROUTER_PORTS`: ``LOW-HIGH`` (e.g. the ports a
+#: firewall opens; the test suite gives each of its parallel workers a slice of its own).
+ROUTER_PORTS_ENV = "FORMATION_ROUTER_PORTS"
 
 
 class NoFreePortError(RuntimeError):
@@ -89,14 +94,30 @@ def free_port(host: str = "127.0.0.1", within: tuple[int, int] | None = None) ->
     return free_ports(1, host, within)[0]
 
 
+def router_ports() -> tuple[int, int]:
+    """The range ``(low, high)`` a run's own router port is drawn from: ``FORMATION_ROUTER_PORTS``
+    (``LOW-HIGH``) where it is set, else :data:`ROUTER_PORTS`. Raises :class:`UsageError`."""
+    text = os.environ.get(ROUTER_PORTS_ENV, "").strip()
+    if not text:
+        return ROUTER_PORTS
+    low_text, _, high_text = text.partition("-")
+    try:
+        low, high = int(low_text), int(high_text)
+    except ValueError:
+        low, high = 0, -1
+    if not 1 <= low <= high <= 65535:
+        raise UsageError(f"{ROUTER_PORTS_ENV}: expected LOW-HIGH with 1 <= LOW <= HIGH <= 65535, got {text!r}")
+    return low, high
+
+
 def router_port(host: str = "127.0.0.1") -> int:
-    """A free port on ``host`` for a run's own router: from :data:`ROUTER_PORTS` when that range
+    """A free port on ``host`` for a run's own router: from :func:`router_ports` when that range
     lies outside the ephemeral one (and has a free port), else any the kernel picks."""
-    low, high = ROUTER_PORTS
+    low, high = router_ports()
     ephemeral = ephemeral_ports()
     if ephemeral is None or high < ephemeral[0] or low > ephemeral[1]:
         try:
-            return free_port(host, ROUTER_PORTS)
+            return free_port(host, (low, high))
         except NoFreePortError:
             pass
     return free_port(host)
