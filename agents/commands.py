@@ -95,10 +95,9 @@ def cmd_agent(args: argparse.Namespace) -> int:
 
 def cmd_agents(args: argparse.Namespace) -> int:
     import gc
-    import sys
 
     import agents.process  # noqa: F401  (imported here, once, before the forks)
-    from formation.errors import FormationError
+    from formation.errors import FormationError, stderr_line
     from transport.processes import ForkedChildren
 
     options, keys, analysis, ids = _prepare(args)
@@ -110,7 +109,7 @@ def cmd_agents(args: argparse.Namespace) -> int:
         try:
             return _run_agent(options, keys, analysis, agent_id, args)
         except FormationError as err:  # (as formation agent's CLI would report it)
-            print(f"formation: error: {err}", file=sys.stderr)
+            stderr_line(f"formation: error: {err}")
             return err.exit_code
 
     gc.collect()

@@ -21,7 +21,6 @@ import math
 import os
 import signal
 import socket
-import sys
 import threading
 import time
 from dataclasses import dataclass
@@ -29,6 +28,7 @@ from functools import partial
 from types import FrameType
 from typing import TYPE_CHECKING, Any
 
+from formation.errors import stderr_line
 from formation.model import FormationModel
 from protocol.agent import AgentCore, Answer, Ask, Exit, Identity, Output, Publish, QueryId
 from protocol.telemetry import TelemetryBuffer
@@ -271,7 +271,7 @@ class AgentProcess:
                 signal.signal(signum, signal.SIG_IGN if core.view().ended == "end" else handler)
         code, message = self.exit
         if message:
-            print(f"formation: error: {message}", file=sys.stderr)
+            stderr_line(f"formation: error: {message}")
         return code
 
     def join(self, timeout: float = JOIN_TIMEOUT_S) -> None:

@@ -7,7 +7,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from formation.errors import FormationError, RunError, UsageError
+from formation.errors import FormationError, RunError, UsageError, stderr_line
 from formation.extensions import load_recorder
 from formation.spec import MODES
 from transport.flags import add_record_flags, add_router_tls_flags, add_session_flags, require_recording, secure_options
@@ -161,7 +161,7 @@ def cmd_coordinator(args: argparse.Namespace) -> int:
         with open_session(options) as session:  # (closed whatever happens)
             code = CoordinatorProcess(analysis, config, session).run()
     except FormationError as err:  # (reported here, so that the verdict line still comes last)
-        print(f"formation: error: {err}", file=sys.stderr)
+        stderr_line(f"formation: error: {err}")
         code = err.exit_code
     if not args.no_verdict_line:
         print_verdict_line(out, keys.run_id)

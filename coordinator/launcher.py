@@ -34,7 +34,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from formation.errors import RunError, UsageError
+from formation.errors import RunError, UsageError, stderr_line
 from formation.extensions import load_recorder
 from transport.processes import die_with_parent, free_port, router_port
 from transport.security import RECORDER_USER
@@ -251,8 +251,8 @@ class Launcher:
                 name = signal.Signals(-code).name
             except ValueError:
                 name = f"signal {-code}"
-            print(f"formation: error: the coordinator (pid {coordinator.pid}) was killed by {name}; the outputs "
-                  f"so far (the last checkpoint) are in {self.out_dir}", file=sys.stderr)
+            stderr_line(f"formation: error: the coordinator (pid {coordinator.pid}) was killed by {name}; the "
+                        f"outputs so far (the last checkpoint) are in {self.out_dir}")
         return code if code is not None and code >= 0 else 128 - (code or 0)
 
     def _cleanup(self) -> None:

@@ -22,7 +22,7 @@ from collections.abc import Sequence
 # decompositions on a loaded 2-core machine). Must be set before numpy is first imported.
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
-from formation.errors import FormationError, Terminated
+from formation.errors import FormationError, Terminated, stderr_line
 
 
 class _Parser(argparse.ArgumentParser):
@@ -59,7 +59,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         code: int = args.handler(args)
         return code
     except FormationError as err:
-        print(f"formation: error: {err}", file=sys.stderr)
+        stderr_line(f"formation: error: {err}")
         return err.exit_code
     except Terminated as err:  # (a KeyboardInterrupt: before it)
         print(f"formation: interrupted by {signal.Signals(err.signum).name}", file=sys.stderr)

@@ -7,6 +7,8 @@ traceback.
 
 from __future__ import annotations
 
+import sys
+
 
 class FormationError(Exception):
     """Base class of every expected, user-facing failure."""
@@ -72,3 +74,14 @@ class Terminated(KeyboardInterrupt):
 def raise_terminated(signum: int, _frame: object) -> None:
     """A signal handler that raises :class:`Terminated` (install it for SIGTERM in the main thread)."""
     raise Terminated(signum)
+
+
+def stderr_line(text: str) -> None:
+    """Write ``text`` and its newline to stderr in one write, and flush.
+
+    The processes of a run share one stderr (the agents forked by ``formation agents``, the pieces
+    of ``formation run``), and where stderr is unbuffered (``PYTHONUNBUFFERED``, ``-u``) ``print``
+    writes the text and the newline separately: two processes' lines could then run together.
+    """
+    sys.stderr.write(text + "\n")
+    sys.stderr.flush()

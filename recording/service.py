@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import queue
 import signal
-import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -24,6 +23,7 @@ from types import FrameType
 from typing import TYPE_CHECKING, Any
 
 from formation.analysis import Analysis
+from formation.errors import stderr_line
 from protocol import codec
 from protocol.agent import COORDINATOR_GRACE_S, END_LINGER_S
 from protocol.outage import ROUTER_OUTAGE_GRACE_S, OutageWatch
@@ -103,7 +103,7 @@ class RecorderProcess:
             for signum, handler in previous.items():
                 signal.signal(signum, handler)
         if message:
-            print(f"formation: error: {message}", file=sys.stderr)
+            stderr_line(f"formation: error: {message}")
         return code
 
     def _work(self, recorder: RunRecorder) -> tuple[int, str | None]:

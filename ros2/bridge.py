@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import queue
 import signal
-import sys
 import time
 from dataclasses import dataclass
 from types import FrameType
@@ -30,6 +29,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from formation.errors import stderr_line
 from formation.model import FormationModel
 from protocol import codec
 from protocol.telemetry import WorldRows, decode_world
@@ -145,10 +145,10 @@ class BridgeProcess:
             for signum, handler in previous.items():
                 signal.signal(signum, handler)
         if self.dropped or self.garbage:
-            print(f"formation: warning: ros2 bridge: {self.dropped} world batches dropped (could not keep up), "
-                  f"{self.garbage} unreadable", file=sys.stderr)
+            stderr_line(f"formation: warning: ros2 bridge: {self.dropped} world batches dropped (could not keep "
+                        f"up), {self.garbage} unreadable")
         if message:
-            print(f"formation: error: {message}", file=sys.stderr)
+            stderr_line(f"formation: error: {message}")
         return code
 
     def _work(self) -> tuple[int, str | None]:
