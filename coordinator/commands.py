@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
 from typing import Any
 
@@ -175,7 +174,7 @@ def print_verdict_line(out: Path, run_id: str) -> None:
 
     line = verdict_line(out, run_id)
     if line is not None:
-        print(line, file=sys.stderr, flush=True)
+        stderr_line(line)
 
 
 def _run_tls(args: argparse.Namespace) -> Any:
@@ -266,7 +265,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         processes = len(spec.ids) + 1 + int(router) + int(record)  # agents, coordinator, router, recorder
         warning = overload_warning(processes, spec.run.dt, cores())
         if warning is not None:
-            print(warning, file=sys.stderr, flush=True)
+            stderr_line(warning)
     from formation.trajectory_stream import salvage
 
     try:

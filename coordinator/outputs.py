@@ -13,7 +13,6 @@ loses well under 0.5 s of the run). Tick 0 is written before its truths are put,
 from __future__ import annotations
 
 import os
-import sys
 from pathlib import Path
 from typing import Any
 
@@ -21,7 +20,7 @@ import numpy as np
 
 from coordinator.summary import run_summary
 from formation.analysis import Analysis
-from formation.errors import AgentLostError, RunError
+from formation.errors import AgentLostError, RunError, stderr_line
 from formation.metrics import distance_errors
 from formation.outputs import TRAJECTORY, read_summary, write_summary, write_trajectory
 from formation.trajectory_stream import STREAM, StreamWriter, to_npz
@@ -86,7 +85,7 @@ def finish(core: CoordinatorCore, analysis: Analysis, run_id: str, out_dir: Path
     if wall_s is None:
         assert core.stop is not None
         if core.stop.status == "interrupted":
-            print(f"formation: {core.stop.message}; no outputs written", file=sys.stderr)
+            stderr_line(f"formation: {core.stop.message}; no outputs written")
             return core.stop.exit_code
         raise RunError(core.stop.message)
     with np.load(out_dir / TRAJECTORY) as f:  # (read back: the coordinator keeps no trajectory)
@@ -104,7 +103,7 @@ def finish(core: CoordinatorCore, analysis: Analysis, run_id: str, out_dir: Path
     if stop.status == "agent-lost":
         raise AgentLostError(stop.message)
     if stop.status == "interrupted":
-        print(f"formation: {stop.message}; outputs written to {out_dir}", file=sys.stderr)
+        stderr_line(f"formation: {stop.message}; outputs written to {out_dir}")
         return stop.exit_code
     raise RunError(stop.message)
 

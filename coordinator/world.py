@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import gc
 import signal
-import sys
 import threading
 import time
 from dataclasses import dataclass
@@ -21,6 +20,7 @@ from typing import TYPE_CHECKING, Any
 
 from coordinator import outputs, steal
 from formation.analysis import Analysis
+from formation.errors import stderr_line
 from formation.outputs import SUMMARY
 from formation.progress import TickProgress
 from formation.spec import Mode
@@ -96,7 +96,7 @@ class CoordinatorProcess:
             elif type(out) is EventOut:
                 self.events_pub.put(codec.encode(codec.Event(out.tick, out.level, out.text)))
                 if out.level == "WARN":
-                    print(f"formation coordinator: {out.text}", file=sys.stderr)
+                    stderr_line(f"formation coordinator: {out.text}")
             elif type(out) is FlushOut:
                 self.session.get(self.keys.recorder_flush, self._flushed, payload=out.payload,
                                  timeout=RECORDER_FLUSH_S)

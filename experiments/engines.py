@@ -35,7 +35,6 @@ import logging
 import multiprocessing
 import os
 import signal
-import sys
 import uuid
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import Future, ProcessPoolExecutor, as_completed
@@ -46,7 +45,7 @@ from typing import Any
 
 from experiments.results import RunKey
 from experiments.runner import RunOutcome, RunTask, describe
-from formation.errors import RunError, UsageError
+from formation.errors import RunError, UsageError, stderr_line
 from transport.processes import die_with_parent
 
 #: The environment variable Dask itself reads for a scheduler's address.
@@ -187,8 +186,8 @@ class DaskEngine(Engine):
             raise RunError(f"--scheduler: cannot reach the Dask scheduler at {self.address} within "
                            f"{CONNECT_TIMEOUT_S:g} s ({err})") from None
         if not self.quiet and not self._client.scheduler_info().get("workers"):
-            print(f"formation sweep: the Dask scheduler at {self.address} has no workers yet; the runs wait for "
-                  "them", file=sys.stderr)
+            stderr_line(f"formation sweep: the Dask scheduler at {self.address} has no workers yet; the runs "
+                        "wait for them")
 
     def _start_local(self, workers: int) -> None:
         quiet_dask_logging()

@@ -40,7 +40,7 @@ from experiments.runner import (
     ZenohJob,
     key_backend,
 )
-from formation.errors import RunError, raise_terminated
+from formation.errors import RunError, raise_terminated, stderr_line
 from formation.spec import FormationSpec
 
 FloatArray = NDArray[np.float64]
@@ -171,7 +171,7 @@ def run_sweep(config: SweepConfig, engine: Engine, advance: Callable[[int, int],
             if isinstance(item, ChunkOutcome):
                 if item.note is not None and item.note not in notes and not config.quiet:
                     notes.add(item.note)
-                    print(f"formation sweep: runs that cannot batch ({item.note}) run one by one", file=sys.stderr)
+                    stderr_line(f"formation sweep: runs that cannot batch ({item.note}) run one by one")
                 for outcome in item.outcomes:
                     record(outcome)
                 return

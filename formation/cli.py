@@ -62,10 +62,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         stderr_line(f"formation: error: {err}")
         return err.exit_code
     except Terminated as err:  # (a KeyboardInterrupt: before it)
-        print(f"formation: interrupted by {signal.Signals(err.signum).name}", file=sys.stderr)
+        stderr_line(f"formation: interrupted by {signal.Signals(err.signum).name}")
         return 128 + err.signum
     except KeyboardInterrupt:
-        print("formation: interrupted", file=sys.stderr)
+        stderr_line("formation: interrupted")
         return 128 + signal.SIGINT
 
 

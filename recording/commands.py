@@ -6,11 +6,10 @@ from __future__ import annotations
 import argparse
 import os
 import signal
-import sys
 from pathlib import Path
 from typing import Any
 
-from formation.errors import UsageError, raise_terminated
+from formation.errors import UsageError, raise_terminated, stderr_line
 from formation.outputs import SPEC_COPY
 from formation.run_files import load_run, run_dir
 
@@ -131,7 +130,7 @@ def cmd_view(args: argparse.Namespace) -> int:
     try:
         with serve_web(rrds, args.web_port, args.grpc_port) as viewer:
             print(viewer.url, flush=True)
-            print("serving on 127.0.0.1; press Ctrl-C to stop", file=sys.stderr, flush=True)
+            stderr_line("serving on 127.0.0.1; press Ctrl-C to stop")
             viewer.proc.wait()
             if viewer.proc.returncode not in (0, None):
                 from formation.errors import RunError

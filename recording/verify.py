@@ -3,11 +3,10 @@
 from __future__ import annotations
 
 import subprocess
-import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from formation.errors import FormationError, RunError
+from formation.errors import FormationError, RunError, stderr_line
 from recording.stream import rerun_executable
 
 #: Seconds a merge or a verification may take before it is considered hung.
@@ -73,6 +72,6 @@ def salvage_if_unfinished(out: Path, who: str) -> None:
     try:
         if salvage_recording(path):
             why = f" ({status})" if status else ""
-            print(f"{who}: the recording was not finished{why}; kept what was written: {path}", file=sys.stderr)
+            stderr_line(f"{who}: the recording was not finished{why}; kept what was written: {path}")
     except FormationError as err:
-        print(f"{who}: the unfinished recording could not be salvaged: {err}", file=sys.stderr)
+        stderr_line(f"{who}: the unfinished recording could not be salvaged: {err}")
