@@ -353,8 +353,7 @@ class _GramBand:
     unknowns renumbered by reverse Cuthill-McKee: every pair of entries in one row of ``J``
     adds its product at one place of the band (``flat``), so forming it is one ``bincount``."""
 
-    order: IntArray  # (N,) the unknowns in band order
-    at: IntArray  # (N,) the band position of each unknown (``order`` inverted)
+    at: IntArray  # (N,) the band position of each unknown
     first: IntArray  # (P,) the entries of J whose products make the band ...
     second: IntArray  # (P,) ... (pairs in one row, the first's unknown not before the second's)
     flat: IntArray  # (P,) where each product is added, in the band flattened (b + 1, N)
@@ -389,7 +388,7 @@ class _GramBand:
         b = int((i - j).max(initial=0))
         if b > BANDED_MAX_FRACTION * N:
             return None
-        return _GramBand(order, at, first.astype(np.int64), second.astype(np.int64), (i - j) * N + j,
+        return _GramBand(at, first.astype(np.int64), second.astype(np.int64), (i - j) * N + j,
                          at[cols], rows.astype(np.int64), b + 1)
 
     def gram(self, values: FloatArray) -> FloatArray:
