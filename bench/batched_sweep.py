@@ -286,8 +286,7 @@ def main() -> int:
             if isinstance(part, dict):
                 part.setdefault("measured", {"machine": earlier["machine"], "command": earlier["command"]})
         for part in results.values():
-            part["measured"] = {"machine": record.machine(),
-                                "command": " ".join(["python", "bench/batched_sweep.py", *sys.argv[1:]])}
+            part["measured"] = {"machine": record.machine(), "command": record.command("batched_sweep")}
         results = {**kept, **results}
     path = record.write(args.json, "batched_sweep", results)
     print(markdown(json.loads(path.read_text())))

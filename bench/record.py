@@ -80,11 +80,14 @@ def machine() -> dict[str, Any]:
     }
 
 
+def command(bench: str, argv: Sequence[str] | None = None) -> str:
+    """The command line that ran ``bench/BENCH.py`` (``argv``: its arguments, default this process's)."""
+    return " ".join(["python", f"bench/{bench}.py", *(sys.argv[1:] if argv is None else argv)])
+
+
 def write(path: str | Path, bench: str, results: Any, argv: Sequence[str] | None = None) -> Path:
     """Write the benchmark document to ``path`` atomically (a temporary file, then a rename)."""
-    args = list(sys.argv[1:] if argv is None else argv)
-    doc = {"bench": bench, "command": " ".join(["python", f"bench/{bench}.py", *args]), "machine": machine(),
-           "results": results}
+    doc = {"bench": bench, "command": command(bench, argv), "machine": machine(), "results": results}
     target = Path(path)
     target.parent.mkdir(parents=True, exist_ok=True)
     atomic_write_bytes(target, (json.dumps(doc, indent=2) + "\n").encode())

@@ -365,14 +365,10 @@ class _GramBand:
     def of(rows: IntArray, cols: IntArray, shape: tuple[int, int]) -> _GramBand | None:
         """The band of ``J^T J`` for entries at (rows, cols), or None if it is wider than
         :data:`formation.spectra.BANDED_MAX_FRACTION` of N."""
-        from scipy.sparse import csr_matrix
-        from scipy.sparse.csgraph import reverse_cuthill_mckee
-
-        from formation.spectra import BANDED_MAX_FRACTION
+        from formation.spectra import BANDED_MAX_FRACTION, gram_order
 
         N = shape[1]
-        pattern = csr_matrix((np.ones(rows.size), (rows, cols)), shape=shape)
-        order = np.asarray(reverse_cuthill_mckee((pattern.T @ pattern).tocsr(), symmetric_mode=True), dtype=np.int64)
+        order = gram_order(rows, cols, shape)
         at = np.empty(N, dtype=np.int64)
         at[order] = np.arange(N)
         by_row = np.argsort(rows, kind="stable")
@@ -413,8 +409,7 @@ class _GramBand:
             x = solveh_banded(damped, rhs, lower=True, check_finite=False)
         except LinAlgError:
             return None
-        out: FloatArray = x[self.at]
-        return out
+        return self.unpermuted(x)
 
     def sparse(self, band: FloatArray) -> Any:
         """``band`` as a symmetric CSC matrix in the unknowns' order."""

@@ -110,15 +110,21 @@ def _dgbbrd() -> Callable[..., None] | None:
     return function
 
 
-def _band_order(R: Any) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
-    """Row and column orders that make the sparse ``R`` (m, n) banded: its columns by reverse
-    Cuthill-McKee of the pattern of ``R^T R``, its rows by their first column in that order."""
+def gram_order(rows: NDArray[np.int64], cols: NDArray[np.int64], shape: tuple[int, int]) -> NDArray[np.int64]:
+    """The columns of a sparse ``J`` (``shape``, entries at ``rows``, ``cols``) in reverse
+    Cuthill-McKee order of the pattern of ``J^T J``: the order that makes ``J^T J`` banded."""
     from scipy.sparse import csr_matrix
     from scipy.sparse.csgraph import reverse_cuthill_mckee
 
+    pattern = csr_matrix((np.ones(rows.size), (rows, cols)), shape=shape)
+    return np.asarray(reverse_cuthill_mckee((pattern.T @ pattern).tocsr(), symmetric_mode=True), dtype=np.int64)
+
+
+def _band_order(R: Any) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """Row and column orders that make the sparse ``R`` (m, n) banded: its columns by
+    :func:`gram_order`, its rows by their first column in that order."""
     C = R.tocoo()
-    pattern = csr_matrix((np.ones(C.nnz), (C.row, C.col)), shape=C.shape)
-    cols = np.asarray(reverse_cuthill_mckee((pattern.T @ pattern).tocsr(), symmetric_mode=True), dtype=np.int64)
+    cols = gram_order(C.row, C.col, C.shape)
     where = np.empty(C.shape[1], dtype=np.int64)
     where[cols] = np.arange(C.shape[1])
     first = np.full(C.shape[0], C.shape[1], dtype=np.int64)
