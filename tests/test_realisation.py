@@ -11,6 +11,7 @@ import json
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -125,8 +126,10 @@ def test_without_the_band_reduction_the_augmented_path_gives_the_same_extremes(
     assert np.allclose(augmented.smallest, banded.smallest, rtol=0.0, atol=1e-12 * banded.largest)
 
 
-def test_the_banded_normal_equations_equal_the_dense_ones() -> None:
-    exact, edges, start = ring(400)  # 800 unknowns: the banded Levenberg-Marquardt step
+def banded_step() -> tuple[Any, Any, np.ndarray, np.ndarray, np.ndarray]:
+    """The banded normal equations of a 400-agent ring's distance residuals (800 unknowns) at its
+    perturbed start: the equations, ``(A, g)`` from them, and ``J`` and ``r`` dense."""
+    exact, edges, start = ring(400)
     m, n = edges.shape[0], exact.shape[0]
     rows = np.repeat(np.arange(m), 4)
     cols = (edges[:, :, None] * 2 + np.arange(2)).reshape(-1)
@@ -138,11 +141,32 @@ def test_the_banded_normal_equations_equal_the_dense_ones() -> None:
     J[rows, cols] = values
     r = np.random.default_rng(1).standard_normal((m,))
     A, g = eq.normal(eq.jacobian(values), r)
+    return eq, A, g, J, r
+
+
+def damped_step(J: np.ndarray, r: np.ndarray, mu: float) -> np.ndarray:
+    """``-(J^T J + mu diag(J^T J) + mu I)^-1 J^T r``, densely (numpy)."""
+    return np.linalg.solve(J.T @ J + mu * np.diag(np.diagonal(J.T @ J) + 1.0), -(J.T @ r))
+
+
+def test_the_banded_normal_equations_equal_the_dense_ones() -> None:
+    eq, A, g, J, r = banded_step()
     assert np.allclose(eq.band.sparse(A).toarray(), J.T @ J, rtol=0.0, atol=1e-12)
     assert np.allclose(eq.band.unpermuted(g), J.T @ r, rtol=0.0, atol=1e-12)
-    mu = 1e-3
-    expected = np.linalg.solve(J.T @ J + mu * np.diag(np.diagonal(J.T @ J) + 1.0), -(J.T @ r))
-    assert np.allclose(eq.solve(A, mu, -g), expected, rtol=1e-9, atol=1e-12)
+    assert np.allclose(eq.solve(A, 1e-3, -g), damped_step(J, r, 1e-3), rtol=1e-9, atol=1e-12)
+
+
+def test_where_banded_cholesky_fails_the_step_is_solved_by_superlu(monkeypatch: pytest.MonkeyPatch) -> None:
+    import scipy.linalg
+
+    eq, A, g, J, r = banded_step()
+
+    def not_positive_definite(*_: object, **__: object) -> None:
+        raise scipy.linalg.LinAlgError("not positive definite")
+
+    monkeypatch.setattr(scipy.linalg, "solveh_banded", not_positive_definite)
+    assert eq.band.solve(A, 1e-3, -g) is None
+    assert np.allclose(eq.solve(A, 1e-3, -g), damped_step(J, r, 1e-3), rtol=1e-9, atol=1e-12)
 
 
 @pytest.mark.parametrize("jitter", [0.001, 0.02])  # realised; stalled on its soft modes (the 1000-ring's case)
